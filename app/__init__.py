@@ -1,0 +1,1 @@
+"""ellipsafe's application layer: CLI, viser server, plots and reports."""

@@ -1,0 +1,1 @@
+"""ellipsafe's planner: the method of Tsai (2014) as pure numerics (no viser, no app)."""

@@ -1,0 +1,232 @@
+"""Batched forward kinematics and Jacobians of a serial URDF chain.
+
+The URDF is parsed once (yourdfpy) into a chain of revolute joints with the fixed transforms
+between them collapsed; every function below then works on numpy arrays with any leading batch
+shape ``(...)``, e.g. a whole planning horizon of configurations in one call.
+
+Conventions:
+  * ``q`` has shape ``(..., n)``, n = number of actuated joints in chain order.
+  * World axes ``z`` and origins ``o`` of the joints have shape ``(..., n, 3)``.
+  * Position Jacobians have shape ``(..., 3, n)``.
+
+For a revolute joint k with world axis z_k through o_k, a point p rigidly attached to a link
+moved by joint k has dp/dq_k = z_k × (p − o_k); joints that do not move the link contribute 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yourdfpy
+
+from planner.exceptions import SpecError
+
+
+def _rotation_generators(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Skew matrix K of a unit axis and K², for Rodrigues' formula R = I + sinθ K + (1−cosθ) K²."""
+    x, y, z = axis
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return k, k @ k
+
+
+@dataclass(frozen=True)
+class Chain:
+    """A kinematic tree of revolute joints with collapsed fixed transforms.
+
+    Attributes:
+        joint_names: actuated joints in chain order.
+        link_names: every link of the URDF.
+        lower, upper, velocity: joint limits from the URDF, shape (n,).
+        joint_parent: nearest actuated ancestor of each joint (−1: the base), shape (n,).
+        joint_offset: fixed transform from the parent joint's frame to joint j's frame before
+            its rotation, shape (n, 4, 4).
+        joint_axis: rotation axis of each joint in its own frame, shape (n, 3).
+        link_joint: nearest actuated ancestor of each link (−1: the base), shape (L,).
+        link_offset: fixed transform from that joint's frame to the link frame, shape (L, 4, 4).
+        moves: ``moves[l, j]`` is True when joint j moves link l, shape (L, n).
+    """
+
+    joint_names: tuple[str, ...]
+    link_names: tuple[str, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    velocity: np.ndarray
+    joint_parent: np.ndarray
+    joint_offset: np.ndarray
+    joint_axis: np.ndarray
+    link_joint: np.ndarray
+    link_offset: np.ndarray
+    moves: np.ndarray
+    _k: np.ndarray
+    _k2: np.ndarray
+
+    @property
+    def n(self) -> int:
+        """Number of actuated joints."""
+        return len(self.joint_names)
+
+    @classmethod
+    def from_urdf(cls, path: str | Path) -> Chain:
+        """Parse a URDF of revolute and fixed joints.
+
+        Raises:
+            SpecError: the file cannot be parsed or holds an unsupported joint type.
+        """
+        path = Path(path)
+        try:
+            urdf = yourdfpy.URDF.load(
+                str(path), build_scene_graph=False, load_meshes=False, build_collision_scene_graph=False
+            )
+        except Exception as exc:  # yourdfpy raises several types on bad XML
+            raise SpecError(f"{path}: cannot parse URDF ({exc})") from exc
+        children: dict[str, list] = {}
+        for joint in urdf.robot.joints:
+            children.setdefault(joint.parent, []).append(joint)
+        child_links = {joint.child for joint in urdf.robot.joints}
+        roots = [link.name for link in urdf.robot.links if link.name not in child_links]
+        if len(roots) != 1:
+            raise SpecError(f"{path}: expected one root link, found {roots}")
+        root = roots[0]
+
+        joint_names: list[str] = []
+        joint_parent: list[int] = []
+        joint_offset: list[np.ndarray] = []
+        joint_axis: list[np.ndarray] = []
+        limits: list[tuple[float, float, float]] = []
+        link_names: list[str] = [root]
+        link_joint: list[int] = [-1]
+        link_offset: list[np.ndarray] = [np.eye(4)]
+
+        # Depth-first walk carrying (nearest actuated joint, transform from its frame).
+        stack: list[tuple[str, int, np.ndarray]] = [(root, -1, np.eye(4))]
+        while stack:
+            link, anc, offset = stack.pop()
+            for joint in children.get(link, []):
+                origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, float)
+                if joint.type in ("revolute", "continuous"):
+                    axis = np.asarray(joint.axis if joint.axis is not None else (1, 0, 0), float)
+                    axis = axis / np.linalg.norm(axis)
+                    joint_names.append(joint.name)
+                    joint_parent.append(anc)
+                    joint_offset.append(offset @ origin)
+                    joint_axis.append(axis)
+                    if joint.type == "continuous" or joint.limit is None:
+                        lim = (-np.inf, np.inf, np.inf)
+                    else:
+                        lim = (
+                            float(joint.limit.lower),
+                            float(joint.limit.upper),
+                            float(joint.limit.velocity or np.inf),
+                        )
+                    limits.append(lim)
+                    child_anc, child_off = len(joint_names) - 1, np.eye(4)
+                elif joint.type == "fixed":
+                    child_anc, child_off = anc, offset @ origin
+                else:
+                    raise SpecError(f"{path}: joint {joint.name!r} has unsupported type {joint.type}")
+                link_names.append(joint.child)
+                link_joint.append(child_anc)
+                link_offset.append(child_off)
+                stack.append((joint.child, child_anc, child_off))
+
+        n = len(joint_names)
+        moves = np.zeros((len(link_names), n), dtype=bool)
+        for li, j in enumerate(link_joint):
+            while j >= 0:
+                moves[li, j] = True
+                j = joint_parent[j]
+        gens = [_rotation_generators(a) for a in joint_axis]
+        lim = np.array(limits, dtype=float).reshape(n, 3)
+        return cls(
+            joint_names=tuple(joint_names),
+            link_names=tuple(link_names),
+            lower=lim[:, 0],
+            upper=lim[:, 1],
+            velocity=lim[:, 2],
+            joint_parent=np.array(joint_parent, dtype=int),
+            joint_offset=np.array(joint_offset).reshape(n, 4, 4),
+            joint_axis=np.array(joint_axis).reshape(n, 3),
+            link_joint=np.array(link_joint, dtype=int),
+            link_offset=np.array(link_offset),
+            moves=moves,
+            _k=np.array([g[0] for g in gens]).reshape(n, 3, 3),
+            _k2=np.array([g[1] for g in gens]).reshape(n, 3, 3),
+        )
+
+    def link_index(self, name: str) -> int:
+        """Index of a link by name.
+
+        Raises:
+            SpecError: no link of that name.
+        """
+        try:
+            return self.link_names.index(name)
+        except ValueError:
+            raise SpecError(f"unknown link {name!r}; links: {', '.join(self.link_names)}") from None
+
+    def joint_frames(self, q: np.ndarray) -> np.ndarray:
+        """World pose of every joint's frame after its rotation, shape (..., n, 4, 4)."""
+        q = np.asarray(q, dtype=float)
+        batch = q.shape[:-1]
+        s, c = np.sin(q)[..., None, None], np.cos(q)[..., None, None]
+        rot = np.eye(3) + s * self._k + (1.0 - c) * self._k2  # (..., n, 3, 3)
+        local = np.broadcast_to(self.joint_offset, (*batch, self.n, 4, 4)).copy()
+        local[..., :3, :3] = self.joint_offset[:, :3, :3] @ rot
+        out = np.empty((*batch, self.n, 4, 4))
+        for j in range(self.n):  # the chain product is sequential by nature
+            p = self.joint_parent[j]
+            out[..., j, :, :] = local[..., j, :, :] if p < 0 else out[..., p, :, :] @ local[..., j, :, :]
+        return out
+
+    def link_poses(self, joint_frames: np.ndarray, links: np.ndarray | list[int]) -> np.ndarray:
+        """World poses of the given links from :meth:`joint_frames`, shape (..., len(links), 4, 4)."""
+        links = np.asarray(links, dtype=int)
+        anc = self.link_joint[links]
+        base = np.broadcast_to(np.eye(4), (*joint_frames.shape[:-3], len(links), 4, 4))
+        frames = np.where((anc >= 0)[:, None, None], joint_frames[..., np.maximum(anc, 0), :, :], base)
+        return frames @ self.link_offset[links]
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        """World pose of every link, shape (..., L, 4, 4), in the order of ``link_names``."""
+        return self.link_poses(self.joint_frames(q), np.arange(len(self.link_names)))
+
+    def axes_origins(self, joint_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World axes z_k and origins o_k of the joints, each (..., n, 3)."""
+        z = np.einsum("...ab,...b->...a", joint_frames[..., :3, :3], self.joint_axis)
+        return z, joint_frames[..., :3, 3]
+
+
+def point_jacobian(z: np.ndarray, o: np.ndarray, moves: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Position Jacobian of world points x rigidly attached to links, shape (..., 3, n).
+
+    Args:
+        z, o: joint axes and origins, (..., n, 3), broadcast against x's batch.
+        moves: (..., n) boolean, which joints move the link of each point.
+        x: world points, (..., 3).
+    """
+    cols = np.cross(z, x[..., None, :] - o) * moves[..., None]  # (..., n, 3)
+    return np.swapaxes(cols, -1, -2)
+
+
+def velocity_jacobian_dq(z: np.ndarray, jac: np.ndarray, qd: np.ndarray) -> np.ndarray:
+    """∂(J(q) q̇)/∂q for a point rigidly attached to a link, shape (..., 3, n).
+
+    With J_j = z_j × (p − o_j): ∂J_j/∂q_k = z_k × J_j for k ≤ j (joint k precedes j in the chain)
+    and z_j × J_k for k > j. Serial chains only (joint order = chain order).
+
+    Args:
+        z: joint axes (..., n, 3).
+        jac: the point's position Jacobian (..., 3, n) (zero columns for joints not moving it).
+        qd: joint velocities (..., n).
+    """
+    n = z.shape[-2]
+    cols = np.swapaxes(jac, -1, -2)  # (..., n, 3): J_j
+    # cross[..., k, j, :] = z_k × J_j
+    cross = np.cross(z[..., :, None, :], cols[..., None, :, :])
+    k_le_j = np.triu(np.ones((n, n), dtype=bool))  # [k, j] with k <= j
+    # For k > j use z_j × J_k = cross[..., j, k] (transpose of the first two axes).
+    d = np.where(k_le_j[..., None], cross, np.swapaxes(cross, -2, -3))  # (..., k, j, 3)
+    out = np.einsum("...kja,...j->...ak", d, qd)
+    return out

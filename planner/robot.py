@@ -1,0 +1,268 @@
+"""Robot specs (``robots/<name>.toml``) and the kinematic quantities the safety index needs.
+
+A :class:`Robot` couples the URDF chain with the spec: acceleration limits, the link ellipsoid
+coordinates (Tables 3.1 and 3.2) and the link masses M_j of (3.11). Task space has dimension
+m = ``task_dim`` (2 for the planar robot, whose joint axes are parallel to world z, 3 otherwise).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from planner.exceptions import SpecError
+from planner.kinematics import Chain, point_jacobian, velocity_jacobian_dq
+from planner.paths import ROBOTS_DIR
+
+
+@dataclass(frozen=True)
+class LinkState:
+    """Ellipsoid coordinates at a batch of configurations (shapes after the batch ``...``).
+
+    Attributes:
+        center: origins x_cj, (..., N_e, m).
+        rotation: world axes of each ellipsoid coordinate (columns), (..., N_e, m, m).
+        Q: ellipsoid matrices Q_j = R diag(λ⁻²) Rᵀ, (..., N_e, m, m).
+        jac: position Jacobians of the origins, (..., N_e, m, n).
+        vel: origin velocities ẋ_cj = J q̇, (..., N_e, m).
+        dvel_dq: ∂ẋ_cj/∂q, (..., N_e, m, n).
+        z, o: joint axes and origins in world, (..., n, 3), for Jacobians at other points.
+    """
+
+    center: np.ndarray
+    rotation: np.ndarray
+    Q: np.ndarray
+    jac: np.ndarray
+    vel: np.ndarray
+    dvel_dq: np.ndarray
+    z: np.ndarray
+    o: np.ndarray
+
+
+@dataclass(frozen=True)
+class EndEffector:
+    """End-effector point and its normal (x) and sliding (y) unit points, for J_p (4.11).
+
+    Attributes:
+        pos: x_e, (..., m).
+        normal_pt, sliding_pt: x_n = x_e + n̂ and x_s = x_e + ŝ, (..., m) (3-D robots only; the
+            planar robot returns the same shapes for uniformity).
+        jac, jac_n, jac_s: their position Jacobians, (..., m, n).
+        rotation: the end-effector frame, (..., 3, 3).
+    """
+
+    pos: np.ndarray
+    normal_pt: np.ndarray
+    sliding_pt: np.ndarray
+    jac: np.ndarray
+    jac_n: np.ndarray
+    jac_s: np.ndarray
+    rotation: np.ndarray
+
+
+@dataclass(frozen=True)
+class Robot:
+    """A robot model: chain, limits, ellipsoid coordinates and masses.
+
+    Attributes:
+        name: robot name (``two_link`` or ``itri_7dof``).
+        urdf_path: path of its URDF.
+        chain: parsed kinematic chain.
+        task_dim: m, the dimension of task space.
+        acc_limit: |q̈| bound per joint (rad/s²).
+        ee_link: index of ``ee_link``.
+        ell_link: link index of each ellipsoid coordinate, (N_e,).
+        ell_origin: ellipsoid origins in their link frames, (N_e, 3).
+        ell_radii: unit-ellipsoid radii λ, (N_e, m).
+        mass: link masses M_j, (N_e,).
+    """
+
+    name: str
+    urdf_path: Path
+    chain: Chain
+    task_dim: int
+    acc_limit: np.ndarray
+    ee_link: int
+    ell_link: np.ndarray
+    ell_origin: np.ndarray
+    ell_radii: np.ndarray
+    mass: np.ndarray
+
+    @property
+    def n(self) -> int:
+        """Number of joints N_j."""
+        return self.chain.n
+
+    @property
+    def n_ell(self) -> int:
+        """Number of ellipsoid coordinates N_e."""
+        return len(self.ell_link)
+
+    @property
+    def q_lower(self) -> np.ndarray:
+        return self.chain.lower
+
+    @property
+    def q_upper(self) -> np.ndarray:
+        return self.chain.upper
+
+    @property
+    def qd_limit(self) -> np.ndarray:
+        return self.chain.velocity
+
+    def link_state(self, q: np.ndarray, qd: np.ndarray) -> LinkState:
+        """Ellipsoid coordinates and their derivatives at configurations ``q``, ``qd`` (..., n)."""
+        m = self.task_dim
+        frames = self.chain.joint_frames(q)
+        z, o = self.chain.axes_origins(frames)
+        poses = self.chain.link_poses(frames, self.ell_link)  # (..., N_e, 4, 4)
+        rot3 = poses[..., :3, :3]
+        center3 = np.einsum("...ab,...b->...a", rot3, self.ell_origin) + poses[..., :3, 3]
+        moves = self.chain.moves[self.ell_link]  # (N_e, n)
+        jac3 = point_jacobian(z[..., None, :, :], o[..., None, :, :], moves, center3)
+        qd = np.asarray(qd, dtype=float)
+        vel3 = np.einsum("...ean,...n->...ea", jac3, qd)
+        dvel3 = velocity_jacobian_dq(z[..., None, :, :], jac3, qd[..., None, :])
+        rot = rot3[..., :m, :m]
+        inv_l2 = 1.0 / self.ell_radii**2  # (N_e, m)
+        Q = np.einsum("...ab,...b,...cb->...ac", rot, inv_l2, rot)
+        return LinkState(
+            center=center3[..., :m],
+            rotation=rot,
+            Q=Q,
+            jac=jac3[..., :m, :],
+            vel=vel3[..., :m],
+            dvel_dq=dvel3[..., :m, :],
+            z=z,
+            o=o,
+        )
+
+    def jacobian_at(self, state: LinkState, x: np.ndarray) -> np.ndarray:
+        """Position Jacobians at world points x (..., N_e, m) rigidly attached to each ellipsoid's link.
+
+        Used by the envelope-theorem gradient of d² (the tangent point x_t moves with the link).
+        Returns (..., N_e, m, n).
+        """
+        m = self.task_dim
+        if m == 2:  # lift planar points into the plane of the links (z = the origin's height)
+            x = np.concatenate([x, np.zeros((*x.shape[:-1], 1))], axis=-1)
+        moves = self.chain.moves[self.ell_link]
+        jac = point_jacobian(state.z[..., None, :, :], state.o[..., None, :, :], moves, x)
+        return jac[..., :m, :]
+
+    def end_effector(self, q: np.ndarray) -> EndEffector:
+        """End-effector position, frame and the Jacobians of (4.23)–(4.36)."""
+        m = self.task_dim
+        frames = self.chain.joint_frames(q)
+        z, o = self.chain.axes_origins(frames)
+        pose = self.chain.link_poses(frames, [self.ee_link])[..., 0, :, :]
+        rot = pose[..., :3, :3]
+        pts = np.stack(
+            [pose[..., :3, 3], pose[..., :3, 3] + rot[..., :, 0], pose[..., :3, 3] + rot[..., :, 1]],
+            axis=-2,
+        )  # (..., 3 points, 3)
+        moves = self.chain.moves[self.ee_link]
+        jac = point_jacobian(z[..., None, :, :], o[..., None, :, :], moves, pts)
+        return EndEffector(
+            pos=pts[..., 0, :m],
+            normal_pt=pts[..., 1, :m],
+            sliding_pt=pts[..., 2, :m],
+            jac=jac[..., 0, :m, :],
+            jac_n=jac[..., 1, :m, :],
+            jac_s=jac[..., 2, :m, :],
+            rotation=rot,
+        )
+
+
+def _number_list(path: Path, key: str, value: object, length: int | None = None) -> np.ndarray:
+    if not isinstance(value, list) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in value
+    ):
+        raise SpecError(f"{path}: {key} must be a list of numbers, got {value!r}")
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise SpecError(f"{path}: {key} must be finite, got {value!r}")
+    if length is not None and len(arr) != length:
+        raise SpecError(f"{path}: {key} must have {length} entries, got {len(arr)}")
+    return arr
+
+
+def load_robot(name_or_path: str | Path) -> Robot:
+    """Load ``robots/<name>.toml`` (or a spec file path) and its URDF.
+
+    Raises:
+        SpecError: a missing file or key, a wrong type, a non-finite or non-positive value; the
+            message names the file and the key.
+    """
+    path = Path(name_or_path)
+    if path.suffix != ".toml":
+        path = ROBOTS_DIR / f"{name_or_path}.toml"
+        if not path.exists():
+            known = ", ".join(sorted(p.stem for p in ROBOTS_DIR.glob("*.toml")))
+            raise SpecError(f"unknown robot {str(name_or_path)!r}; known robots: {known}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise SpecError(f"{path}: no such robot spec") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{path}: TOML syntax error: {exc}") from None
+
+    def get(key: str, kind: type | tuple[type, ...], table: dict = data, prefix: str = "") -> object:
+        if key not in table:
+            raise SpecError(f"{path}: missing key {prefix}{key}")
+        value = table[key]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise SpecError(f"{path}: {prefix}{key} has the wrong type ({type(value).__name__})")
+        return value
+
+    name = str(get("name", str))
+    urdf_path = path.parent / str(get("urdf", str))
+    if not urdf_path.exists():
+        raise SpecError(f"{path}: urdf: no such file {urdf_path}")
+    chain = Chain.from_urdf(urdf_path)
+    task_dim = int(get("task_dim", int))  # type: ignore[arg-type]
+    if task_dim not in (2, 3):
+        raise SpecError(f"{path}: task_dim must be 2 or 3, got {task_dim}")
+    if np.any(chain.lower >= chain.upper):
+        raise SpecError(f"{urdf_path}: joint limits: lower must be below upper")
+    ee_link = chain.link_index(str(get("ee_link", str)))
+    limits = get("limits", dict)
+    acc = _number_list(path, "limits.acceleration", limits.get("acceleration"), chain.n)  # type: ignore[union-attr]
+    if np.any(acc <= 0):
+        raise SpecError(f"{path}: limits.acceleration must be positive")
+    ells = get("ellipsoids", list)
+    if not ells:
+        raise SpecError(f"{path}: ellipsoids must list at least one ellipsoid coordinate")
+    links, origins, radii, masses = [], [], [], []
+    for k, ell in enumerate(ells):  # type: ignore[arg-type]
+        pre = f"ellipsoids[{k}]."
+        if not isinstance(ell, dict):
+            raise SpecError(f"{path}: ellipsoids[{k}] must be a table")
+        try:
+            links.append(chain.link_index(str(get("link", str, ell, pre))))
+        except SpecError as exc:
+            raise SpecError(f"{path}: {pre}link: {exc}") from None
+        origins.append(_number_list(path, pre + "origin", ell.get("origin"), 3))
+        r = _number_list(path, pre + "radii", ell.get("radii"), task_dim)
+        if np.any(r <= 0):
+            raise SpecError(f"{path}: {pre}radii must be positive, got {r.tolist()}")
+        radii.append(r)
+        mass = get("mass", (int, float), ell, pre)
+        if not np.isfinite(mass) or mass <= 0:  # type: ignore[arg-type]
+            raise SpecError(f"{path}: {pre}mass must be positive and finite")
+        masses.append(float(mass))  # type: ignore[arg-type]
+    return Robot(
+        name=name,
+        urdf_path=urdf_path,
+        chain=chain,
+        task_dim=task_dim,
+        acc_limit=acc,
+        ee_link=ee_link,
+        ell_link=np.array(links, dtype=int),
+        ell_origin=np.array(origins),
+        ell_radii=np.array(radii),
+        mass=np.array(masses),
+    )

@@ -1,0 +1,68 @@
+#!/usr/bin/env python3
+"""One-command bootstrap: create .venv, install ellipsafe into it, and run a job.
+
+    python3 tasks.py demo    # set up and start the browser demo (ellipsafe serve)
+    python3 tasks.py test    # set up and run the whole test suite (ruff + pytest)
+    python3 tasks.py setup   # only set up .venv
+
+Needs nothing but Python >= 3.11 (venv and pip ship with it). Extra arguments after the job are
+passed on (``python3 tasks.py demo --port 8090``, ``python3 tasks.py test -k kinematics``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+VENV = ROOT / ".venv"
+BIN = VENV / ("Scripts" if os.name == "nt" else "bin")
+PY = BIN / "python"
+STAMP = VENV / ".ellipsafe-installed"
+
+
+def _run(*cmd: str | Path) -> int:
+    return subprocess.call([str(c) for c in cmd], cwd=ROOT)
+
+
+def setup(extras: str) -> None:
+    """Create .venv and (re)install when pyproject.toml changed since the last install."""
+    if sys.version_info < (3, 11):
+        sys.exit(f"ellipsafe needs Python >= 3.11; this is {sys.version.split()[0]}")
+    if not PY.exists():
+        print("creating .venv ...", flush=True)
+        venv.EnvBuilder(with_pip=True).create(VENV)
+    digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes() + extras.encode()).hexdigest()
+    if STAMP.exists() and STAMP.read_text() == digest:
+        return
+    print(f"installing ellipsafe[{extras}] into .venv ...", flush=True)
+    if _run(PY, "-m", "pip", "install", "-q", "--upgrade", "pip") != 0:
+        sys.exit("pip upgrade failed")
+    if _run(PY, "-m", "pip", "install", "-q", "-e", f".[{extras}]") != 0:
+        sys.exit("installing ellipsafe failed")
+    STAMP.write_text(digest)
+
+
+def main() -> None:
+    job, *rest = sys.argv[1:] or ["demo"]
+    if job == "setup":
+        setup("test")
+    elif job == "demo":
+        setup("test")
+        sys.exit(_run(BIN / "ellipsafe", "serve", *rest))
+    elif job == "test":
+        setup("test")
+        for cmd in (("ruff", "check", "."), ("ruff", "format", "--check", ".")):
+            if _run(BIN / cmd[0], *cmd[1:]) != 0:
+                sys.exit(f"{' '.join(cmd)} failed")
+        sys.exit(_run(PY, "-m", "pytest", *rest))
+    else:
+        sys.exit(f"unknown job {job!r}; use demo, test or setup")
+
+
+if __name__ == "__main__":
+    main()
