@@ -1,0 +1,94 @@
+"""The ``ellipsafe`` command line: ``run`` (headless), ``serve`` (browser demo), ``bench``, ``sweep``.
+
+Bad input (a file, an argument) prints one line naming what is wrong and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from planner.exceptions import EllipsafeError
+
+EXIT_USAGE = 2
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run a scenario headless and write log.json / summary.json")
+    p.add_argument("scenario", help="scenario name (static_scenarios/) or path to a .toml file")
+    p.add_argument("--formulation", choices=("qp", "qps", "nlp"), default="qps")
+    p.add_argument("--candidate", type=int, choices=(1, 2), default=None)
+    p.add_argument("--steps", type=_positive_int, default=None, help="run exactly this many steps")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>)")
+    p.add_argument("--plots", action="store_true", help="also write path/SI/jerk PNG figures")
+    p.set_defaults(func=cmd_run)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from app.report import log_document, write_run
+    from planner.scenario import load_scenario
+    from planner.simulation import RunOptions, Simulation, summarize
+
+    scenario = load_scenario(args.scenario)
+    options = RunOptions(
+        formulation=args.formulation, candidate=args.candidate, stop_at_goal=args.steps is None
+    )
+    sim = Simulation(scenario, options)
+    total = args.steps or scenario.max_steps
+    with tqdm(total=total, desc=f"{scenario.name} {args.formulation}", unit="step") as bar:
+        sim.run(total, progress=lambda _k: bar.update(1))
+    doc = log_document(sim)
+    out = args.out or Path("runs") / f"{scenario.name}_{args.formulation}_c{sim.config.safety.candidate}"
+    write_run(out, doc)
+    if args.plots:
+        from app.plots import write_plots
+
+        write_plots(doc, out)
+    s = summarize(sim.log, scenario.dt)
+    reached = f"goal at step {s['steps_to_goal']}" if s["reached_goal"] else "goal NOT reached"
+    print(
+        f"{scenario.name} {args.formulation.upper()} c{sim.config.safety.candidate}: {reached}, "
+        f"max SI {s['max_si']:.4f}, max |jerk| {s['max_abs_jerk']:.0f} rad/s³, replan median "
+        f"{1e3 * s['replan_time_median_s']:.2f} ms (p99 {1e3 * s['replan_time_p99_s']:.2f} ms), "
+        f"fallbacks {s['fallbacks']} → {out}"
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ellipsafe",
+        description="Online collision-free trajectory generation in ellipsoid coordinates.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_run(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except EllipsafeError as exc:
+        print(f"ellipsafe: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

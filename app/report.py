@@ -1,0 +1,79 @@
+"""log.json and summary.json of a headless run (the keys are a public contract: see README)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from planner.scenario import Scenario
+from planner.simulation import RunLog, Simulation, summarize
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def log_document(sim: Simulation, *, noise: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The whole log.json document of a finished (or stopped) simulation."""
+    sc: Scenario = sim.scenario
+    log: RunLog = sim.log
+    cfg = sim.config
+    steps = [
+        {
+            "t": round(s.t, 10),
+            "q": s.q.tolist(),
+            "qd": s.qd.tolist(),
+            "qdd": s.qdd.tolist(),
+            "ee": s.ee.tolist(),
+            "si": _finite(s.si),
+            "dsi_term": _finite(s.dsi_term),
+            "msi_term": _finite(s.msi_term),
+        }
+        for s in log.steps
+    ]
+    agents: dict[str, Any] = {
+        "centers": [s.centers.tolist() for s in log.steps],
+        "matrices": [s.matrices.tolist() for s in log.steps],
+        "velocities": [s.velocities.tolist() for s in log.steps],
+    }
+    if any(s.measured_centers is not None for s in log.steps):
+        agents["measured_centers"] = [
+            None if s.measured_centers is None else s.measured_centers.tolist() for s in log.steps
+        ]
+    return {
+        "scenario": sc.name,
+        "robot": sc.robot.name,
+        "dt": sc.dt,
+        "Tc": sc.Tc,
+        "N": sc.N,
+        "formulation": cfg.formulation,
+        "candidate": cfg.safety.candidate,
+        "noise": noise or {"mode": "none", "sigma": 0.0},
+        "params": {
+            **{k: float(v) for k, v in sc.params.items()},
+            "k_dsi": cfg.safety.k_dsi,
+            "k_msi": cfg.safety.k_msi,
+            "S_a": cfg.safety.S_a,
+            "epsilon": cfg.epsilon,
+        },
+        "goal": {
+            "position": sc.goal_pos.tolist(),
+            "normal": sc.goal_normal.tolist(),
+            "sliding": sc.goal_sliding.tolist(),
+            "q": sc.q_goal.tolist(),
+        },
+        "steps": steps,
+        "agents": agents,
+        "replans": log.replans,
+        "summary": summarize(log, sc.dt),
+    }
+
+
+def write_run(out: Path, doc: dict[str, Any]) -> None:
+    """Write log.json and summary.json into ``out`` (created if needed)."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "log.json").write_text(json.dumps(doc))
+    (out / "summary.json").write_text(json.dumps(doc["summary"], indent=2))

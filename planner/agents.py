@@ -1,0 +1,89 @@
+"""Agent position estimation block (section 4.2): measurements in, predicted ellipsoids out.
+
+Every T_c control steps the sensor reports the agents; the estimator turns the current and the
+previous report into a constant-velocity prediction over the planning horizon:
+
+* humans, in task space: v = (x_(k) − x_(k−T_c)) / (T_c Δt) (4.1), x_(k+l) = x_(k) + l Δt v (4.2),
+  P unchanged (4.3);
+* a master robot, in joint space: q̇_m = (q_m(k) − q_m(k−T_c)) / (T_c Δt) (4.4),
+  q_m(k+l) = q_m(k) + l Δt q̇_m (4.5), its ellipsoids through forward kinematics.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class AgentPrediction:
+    """Predicted agent ellipsoids at the plan steps l = 1..N.
+
+    Attributes:
+        centers: (N, N_o, m).
+        matrices: (N, N_o, m, m).
+        velocities: (N, N_o, m), the centre velocities ẋ_oi used by the MSI (3.11).
+    """
+
+    centers: np.ndarray
+    matrices: np.ndarray
+    velocities: np.ndarray
+
+
+class TaskSpaceEstimator:
+    """Constant-velocity prediction of agent centres in task space, (4.1)–(4.3)."""
+
+    def __init__(self, dt: float, Tc: int) -> None:
+        self.dt, self.Tc = dt, Tc
+        self._prev: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def predict(self, centers: np.ndarray, matrices: np.ndarray, N: int) -> AgentPrediction:
+        """Take the measurement of this replan and predict l = 1..N steps ahead."""
+        centers = np.asarray(centers, dtype=float)
+        if self._prev is None or self._prev.shape != centers.shape:
+            v = np.zeros_like(centers)
+        else:
+            v = (centers - self._prev) / (self.Tc * self.dt)  # (4.1)
+        self._prev = centers.copy()
+        l = np.arange(1, N + 1, dtype=float)[:, None, None]
+        return AgentPrediction(
+            centers=centers[None] + l * self.dt * v[None],  # (4.2)
+            matrices=np.broadcast_to(matrices, (N, *matrices.shape)).copy(),  # (4.3)
+            velocities=np.broadcast_to(v, (N, *v.shape)).copy(),
+        )
+
+
+class JointSpaceEstimator:
+    """Constant-velocity prediction of a master robot in joint space, (4.4)–(4.5).
+
+    Args:
+        dt, Tc: control period and measurement interval in steps.
+        ellipsoids: maps master joint positions (..., n) and velocities (..., n) to its ellipsoid
+            centres (..., N_o, m), matrices (..., N_o, m, m) and centre velocities (..., N_o, m).
+    """
+
+    def __init__(
+        self,
+        dt: float,
+        Tc: int,
+        ellipsoids: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]],
+    ) -> None:
+        self.dt, self.Tc, self.ellipsoids = dt, Tc, ellipsoids
+        self._prev: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def predict(self, q_m: np.ndarray, N: int) -> AgentPrediction:
+        q_m = np.asarray(q_m, dtype=float)
+        qd = np.zeros_like(q_m) if self._prev is None else (q_m - self._prev) / (self.Tc * self.dt)
+        self._prev = q_m.copy()
+        l = np.arange(1, N + 1, dtype=float)[:, None]
+        qs = q_m[None] + l * self.dt * qd[None]  # (4.5)
+        centers, matrices, vel = self.ellipsoids(qs, np.broadcast_to(qd, qs.shape))
+        return AgentPrediction(centers=centers, matrices=matrices, velocities=vel)

@@ -1,0 +1,345 @@
+"""The decision-making block: linearise around the previous plan, solve, verify, fall back.
+
+One replan (section 4.5):
+
+1. the linearisation point z^0 is the previous plan shifted by T_c steps (its tail extended at
+   constant velocity);
+2. J_p is linearised (4.23)–(4.36) and every safety inequality (4.16)/(4.19) is replaced by its
+   first-order expansion (4.20) with analytic gradients;
+3. the QP (4.37) is solved by OSQP (QPS: only the rows selected in section 4.6);
+4. what the dissertation lacked: the true, nonlinear SI is evaluated along the new plan against
+   the predicted agents; violated rows are added (QPS) and the problem re-linearised around the
+   new plan and solved again, for a bounded number of passes;
+5. a plan that stays unsafe, or a failed solve, never ends the run: the previous plan is kept if it
+   is still safe, otherwise the robot brakes at the largest deceleration the limits allow.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planner.agents import AgentPrediction
+from planner.qp import PAD_RHS, QPProblem, QPWeights, discrete_model
+from planner.robot import Robot
+from planner.safety import SafetyParams, evaluate
+
+
+@dataclass(frozen=True)
+class Goal:
+    """Goal of J_p (4.11): position x_g and the unit normal / sliding axes of the goal frame."""
+
+    pos: np.ndarray
+    normal: np.ndarray
+    sliding: np.ndarray
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Parameters of the decision-making block (Tables 5.1 and 5.3).
+
+    Attributes:
+        dt: control period Δt.
+        N: planning horizon.
+        Tc: replan interval in control steps.
+        weights: k_p, k_pns, k_u of (4.10a)/(4.11).
+        epsilon: trust bound ε of (4.39)–(4.40).
+        safety: k_dsi, k_msi, S_a, candidate.
+        formulation: ``"qp"``, ``"qps"`` or ``"nlp"``.
+        qps_threshold: slack below which a row counts as almost active (0.1, section 4.6).
+        max_passes: verification passes (solve, check the true SI, re-linearise).
+        violation_tol: how far above S_a the true SI of an accepted plan may be.
+    """
+
+    dt: float
+    N: int
+    Tc: int
+    weights: QPWeights
+    epsilon: float
+    safety: SafetyParams
+    formulation: str = "qp"
+    qps_threshold: float = 0.1
+    max_passes: int = 4
+    violation_tol: float = 1e-4
+
+
+@dataclass(frozen=True)
+class ReplanResult:
+    """What one replan produced and how long it took.
+
+    Attributes:
+        z: planned states z_(1..N), (N, 2n).
+        u: planned inputs u_(0..N−1), (N, n).
+        status: solver status of the last pass, or the fallback taken.
+        fallback: ``None``, ``"kept_previous"`` or ``"brake"``.
+        n_safety_constraints: safety rows in the (last) QP.
+        passes: solves performed.
+        time_s, linearize_s, solve_s: wall-clock time of the whole replan, of building the
+            linearisation and of the solver calls.
+        max_si: largest true SI of the returned plan against the prediction.
+    """
+
+    z: np.ndarray
+    u: np.ndarray
+    status: str
+    fallback: str | None
+    n_safety_constraints: int
+    passes: int
+    time_s: float
+    linearize_s: float
+    solve_s: float
+    max_si: float
+
+
+def rollout(z0: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+    """States z_(1..N) of (4.8) from z_(0) and inputs u_(0..N−1)."""
+    n = u.shape[-1]
+    A, B = discrete_model(n, dt)
+    z = np.empty((len(u), 2 * n))
+    cur = z0
+    for k in range(len(u)):  # N ≤ 16 small matrix-vector products
+        cur = A @ cur + B @ u[k]
+        z[k] = cur
+    return z
+
+
+def brake_inputs(qd: np.ndarray, acc_limit: np.ndarray, dt: float, N: int) -> np.ndarray:
+    """Largest deceleration the limits allow, ending exactly at rest, (N, n)."""
+    u = np.zeros((N, len(qd)))
+    v = qd.copy()
+    for k in range(N):
+        u[k] = np.clip(-v / dt, -acc_limit, acc_limit)
+        v = v + dt * u[k]
+    return u
+
+
+@dataclass
+class _Selection:
+    """QPS row selection: rows[k] = indices into the 2·N_e·N_o candidate rows of step k."""
+
+    rows: list[np.ndarray] = field(default_factory=list)
+
+
+class DecisionMaker:
+    """Receding-horizon planner for one robot (QP / QPS; NLP lives in :mod:`planner.nlp`)."""
+
+    def __init__(self, robot: Robot, config: PlannerConfig, goal: Goal, n_agents: int) -> None:
+        if config.formulation not in ("qp", "qps"):
+            raise ValueError(f"DecisionMaker handles qp and qps, not {config.formulation!r}")
+        self.robot, self.config, self.goal, self.n_agents = robot, config, goal, n_agents
+        n, N = robot.n, config.N
+        self.n_rows = 2 * robot.n_ell * n_agents  # candidate rows per step
+        self._capacity = self.n_rows if config.formulation == "qp" else min(self.n_rows, 16)
+        self.qp = self._build(self._capacity)
+        self.z_lo = np.concatenate([robot.q_lower, -robot.qd_limit])
+        self.z_hi = np.concatenate([robot.q_upper, robot.qd_limit])
+        self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (z, u) of the last plan
+        self._selected: list[np.ndarray] = [np.zeros(0, int) for _ in range(N)]
+        self.rebuilds = 0
+
+    # -- construction -------------------------------------------------------------------------
+
+    def _build(self, capacity: int) -> QPProblem:
+        r, c = self.robot, self.config
+        qp = QPProblem(n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=capacity, weights=c.weights)
+        qp.params["u_lo"].value = -r.acc_limit
+        qp.params["u_hi"].value = r.acc_limit
+        return qp
+
+    def reset(self) -> None:
+        """Forget the previous plan and the QPS selection."""
+        self.prev = None
+        self._selected = [np.zeros(0, int) for _ in range(self.config.N)]
+
+    # -- one replan ---------------------------------------------------------------------------
+
+    def linearization_point(self, z0: np.ndarray) -> np.ndarray:
+        """z_k^0: the previous plan shifted by T_c, its tail extended at constant velocity."""
+        n, N, Tc, dt = self.robot.n, self.config.N, self.config.Tc, self.config.dt
+        if self.prev is None:
+            base = z0[None].repeat(N, 0)
+            base[:, :n] += dt * np.arange(1, N + 1)[:, None] * z0[None, n:]
+        else:
+            z_prev = self.prev[0]
+            keep = z_prev[Tc:]
+            tail = keep[-1:] if len(keep) else z0[None]
+            ext = np.repeat(tail, N - len(keep), 0)
+            ext[:, :n] += dt * np.arange(1, N - len(keep) + 1)[:, None] * tail[:, n:]
+            base = np.concatenate([keep, ext])
+        return np.clip(base, self.z_lo, self.z_hi)
+
+    def _objective_params(self, z0: np.ndarray, z_lin: np.ndarray) -> None:
+        """a_pe, B_pe (4.25)–(4.26) and, for 3-D robots, a_pn, a_ps, B_pn, B_ps (4.33)–(4.36)."""
+        n, dt, g = self.robot.n, self.config.dt, self.goal
+        qs = np.concatenate([z0[None, :n], z_lin[: self.config.N - 1, :n]])
+        ee = self.robot.end_effector(qs)
+        qd0 = z0[n:]
+        p = self.qp.params
+
+        def blocks(jac: np.ndarray) -> np.ndarray:  # [J(q_1^0), …, J(q_{N−1}^0)], (m, (N−1) n)
+            return np.concatenate(list(jac[1:]), axis=1)
+
+        p["a_pe"].value = ee.pos[0] + dt * ee.jac[0] @ qd0 - g.pos
+        p["B_pe"].value = blocks(ee.jac)
+        if "a_pn" in p:
+            p["a_pn"].value = ee.normal_pt[0] + dt * ee.jac_n[0] @ qd0 - (g.pos + g.normal)
+            p["a_ps"].value = ee.sliding_pt[0] + dt * ee.jac_s[0] @ qd0 - (g.pos + g.sliding)
+            p["B_pn"].value = blocks(ee.jac_n)
+            p["B_ps"].value = blocks(ee.jac_s)
+
+    def _safety_rows(
+        self, z_lin: np.ndarray, pred: AgentPrediction
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Constant terms c (N, R) and gradients m (N, R, 2n) of all candidate rows (4.21)/(4.22)."""
+        n = self.robot.n
+        state = self.robot.link_state(z_lin[:, :n], z_lin[:, n:])
+        terms = evaluate(
+            self.robot,
+            state,
+            pred.centers,
+            pred.matrices,
+            pred.velocities,
+            self.config.safety,
+            gradients=True,
+        )
+        N = self.config.N
+        c = np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
+        grad = np.concatenate(
+            [terms.grad_a.reshape(N, -1, 2 * n), terms.grad_b.reshape(N, -1, 2 * n)], axis=1
+        )
+        return c, grad
+
+    def true_rows(self, z: np.ndarray, pred: AgentPrediction) -> np.ndarray:
+        """Nonlinear constraint values g (N, R) of every candidate row along a plan."""
+        n, N = self.robot.n, len(z)
+        state = self.robot.link_state(z[:, :n], z[:, n:])
+        terms = evaluate(
+            self.robot, state, pred.centers[:N], pred.matrices[:N], pred.velocities[:N],
+            self.config.safety,
+        )  # fmt: skip
+        return np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
+
+    def _fill_safety(self, c: np.ndarray, grad: np.ndarray, z_lin: np.ndarray) -> int:
+        """Write the selected rows into G, h; returns the number of real (non-padding) rows."""
+        N, cap, S_a = self.config.N, self._capacity, self.config.safety.S_a
+        rhs = S_a - c + np.einsum("krc,kc->kr", grad, z_lin)  # (4.20) moved to G z ≤ h
+        if self.config.formulation == "qp":
+            self.qp.params["G"].value = grad.reshape(N * cap, -1)
+            self.qp.params["h"].value = rhs.reshape(-1)
+            return N * cap
+        need = max((len(r) for r in self._selected), default=0)
+        if need > cap:  # grow the fixed-shape block once (one new canonicalisation)
+            while cap < need:
+                cap = min(self.n_rows, 2 * cap)
+            self._capacity = cap
+            self.qp = self._build(cap)
+            self.rebuilds += 1
+        G = np.zeros((N, cap, grad.shape[-1]))
+        h = np.full((N, cap), PAD_RHS)
+        for k, rows in enumerate(self._selected):  # ≤ N short fancy-index copies
+            G[k, : len(rows)] = grad[k, rows]
+            h[k, : len(rows)] = rhs[k, rows]
+        self.qp.params["G"].value = G.reshape(N * cap, -1)
+        self.qp.params["h"].value = h.reshape(-1)
+        return int(sum(len(r) for r in self._selected))
+
+    def _shift_selection(self) -> None:
+        """Move last replan's almost-active rows T_c steps earlier; new tail steps inherit the last."""
+        Tc, N = self.config.Tc, self.config.N
+        sel = self._selected[Tc:] or [np.zeros(0, int)]
+        self._selected = sel + [sel[-1]] * (N - len(sel))
+
+    def _select_from(self, g: np.ndarray, *, union: bool = False) -> None:
+        """Section 4.6: keep rows whose slack S_a − g is at most the threshold.
+
+        With ``union`` the rows already selected stay (verification passes only ever add rows).
+        """
+        slack = self.config.safety.S_a - g
+        new = [np.flatnonzero(s <= self.config.qps_threshold) for s in slack]
+        if union:
+            new = [np.union1d(a, b) for a, b in zip(self._selected, new, strict=True)]
+        self._selected = new
+
+    def replan(self, z0: np.ndarray, u_prev: np.ndarray, pred: AgentPrediction) -> ReplanResult:
+        """One replan from the current state z_(0) and the last applied input u_(−1)."""
+        t_start = time.perf_counter()
+        cfg, n = self.config, self.robot.n
+        S_a = cfg.safety.S_a
+        lin_s = solve_s = 0.0
+        if cfg.formulation == "qps":
+            self._shift_selection()
+        z_lin = self.linearization_point(z0)
+        p = self.qp.params
+        status, n_rows, passes = "not_solved", 0, 0
+        best: tuple[np.ndarray, np.ndarray, float] | None = None
+        for passes in range(1, cfg.max_passes + 1):  # noqa: B007
+            t0 = time.perf_counter()
+            self._objective_params(z0, z_lin)
+            c, grad = self._safety_rows(z_lin, pred)
+            if cfg.formulation == "qps" and passes == 1 and self.prev is None:
+                self._select_from(c)  # first replan: select from the linearisation point
+            n_rows = self._fill_safety(c, grad, z_lin)
+            p = self.qp.params
+            p["z0"].value = z0
+            p["u_prev"].value = u_prev
+            p["z_lo"].value = np.maximum(self.z_lo, z_lin - cfg.epsilon)
+            p["z_hi"].value = np.minimum(self.z_hi, z_lin + cfg.epsilon)
+            t1 = time.perf_counter()
+            status = self.qp.solve()
+            t2 = time.perf_counter()
+            lin_s += t1 - t0
+            solve_s += t2 - t1
+            if status not in ("optimal", "optimal_inaccurate") or self.qp.u.value is None:
+                break
+            u = np.asarray(self.qp.u.value)
+            z = rollout(z0, u, cfg.dt)  # exact states of the inputs (removes solver tolerance)
+            g = self.true_rows(z, pred)
+            worst = float(g.max()) if g.size else 0.0
+            if cfg.formulation == "qps":
+                self._select_from(g, union=passes > 1 or worst > S_a + cfg.violation_tol)
+            if best is None or worst < best[2]:
+                best = (z, u, worst)
+            if worst <= S_a + cfg.violation_tol:
+                break
+            z_lin = z  # re-linearise around the new plan (violated rows are selected above)
+        result_z: np.ndarray
+        fallback = None
+        if best is not None and best[2] <= S_a + cfg.violation_tol:
+            result_z, result_u, max_si = best
+        else:
+            result_z, result_u, max_si, fallback = self._fallback(z0, pred)
+            status = f"{status}->{fallback}"
+        self.prev = (result_z, result_u)
+        return ReplanResult(
+            z=result_z,
+            u=result_u,
+            status=status,
+            fallback=fallback,
+            n_safety_constraints=n_rows,
+            passes=passes,
+            time_s=time.perf_counter() - t_start,
+            linearize_s=lin_s,
+            solve_s=solve_s,
+            max_si=max_si,
+        )
+
+    def _fallback(
+        self, z0: np.ndarray, pred: AgentPrediction
+    ) -> tuple[np.ndarray, np.ndarray, float, str]:
+        """Keep the previous plan if it is still safe, otherwise brake as hard as allowed."""
+        cfg, n = self.config, self.robot.n
+        if self.prev is not None:
+            z_prev, u_prev = self.prev
+            u = u_prev[cfg.Tc :]
+            tail = brake_inputs(z_prev[-1, n:], self.robot.acc_limit, cfg.dt, cfg.N - len(u))
+            u = np.concatenate([u, tail])
+            z = rollout(z0, u, cfg.dt)
+            g = self.true_rows(z, pred)
+            inside = np.all((z >= self.z_lo - 1e-9) & (z <= self.z_hi + 1e-9))
+            if inside and g.max() <= cfg.safety.S_a + cfg.violation_tol:
+                return z, u, float(g.max()), "kept_previous"
+        u = brake_inputs(z0[n:], self.robot.acc_limit, cfg.dt, cfg.N)
+        z = rollout(z0, u, cfg.dt)
+        return z, u, float(self.true_rows(z, pred).max()), "brake"

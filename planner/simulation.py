@@ -1,0 +1,298 @@
+"""The receding-horizon loop (section 4.5) and its log: world → sensor → estimation → decision
+→ controller, one control step at a time.
+
+The same :class:`Simulation` drives the headless run, the benchmark, the sweeps and the browser.
+Every T_c steps the sensor reads the world (ground truth plus optional noise), the estimator
+predicts the agents over the horizon and the decision-making block replans; in between, the
+controller tracks the plan ideally (z_(k+1) = A_d z_(k) + B_d u_(k), (4.8)).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from planner.agents import AgentPrediction, JointSpaceEstimator, TaskSpaceEstimator
+from planner.decision import DecisionMaker, Goal, PlannerConfig, ReplanResult, rollout
+from planner.qp import QPWeights
+from planner.safety import SafetyParams, evaluate
+from planner.scenario import Scenario
+
+GOAL_TOL = 0.01  # m: end-effector within 1 cm of the goal ...
+REST_TOL = 0.01  # rad/s: ... with every joint speed below this ("at rest")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Choices a user makes for one run (the rest comes from the scenario file)."""
+
+    formulation: str = "qps"
+    candidate: int | None = None  # None: the scenario's
+    S_a: float | None = None
+    k_msi: float | None = None
+    stop_at_goal: bool = True
+
+
+@dataclass
+class StepRecord:
+    """One control step of the log (see README, log.json)."""
+
+    t: float
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    ee: np.ndarray
+    si: float
+    dsi_term: float
+    msi_term: float
+    centers: np.ndarray
+    matrices: np.ndarray
+    velocities: np.ndarray
+    measured_centers: np.ndarray | None = None
+
+
+@dataclass
+class RunLog:
+    """Everything a run produced."""
+
+    steps: list[StepRecord] = field(default_factory=list)
+    replans: list[dict[str, Any]] = field(default_factory=list)
+    steps_to_goal: int | None = None
+
+
+def planner_config(scenario: Scenario, options: RunOptions) -> PlannerConfig:
+    """PlannerConfig from the scenario's parameters and the user's options."""
+    p = scenario.params
+    safety = SafetyParams(
+        k_dsi=p["k_dsi"],
+        k_msi=options.k_msi if options.k_msi is not None else p["k_msi"],
+        S_a=options.S_a if options.S_a is not None else p["S_a"],
+        candidate=options.candidate or scenario.candidate,
+    )
+    return PlannerConfig(
+        dt=scenario.dt,
+        N=scenario.N,
+        Tc=scenario.Tc,
+        weights=QPWeights(k_p=p["k_p"], k_pns=p["k_pns"], k_u=p["k_u"]),
+        epsilon=p["epsilon"],
+        safety=safety,
+        formulation=options.formulation,
+    )
+
+
+def make_decision_maker(scenario: Scenario, config: PlannerConfig) -> Any:
+    """The decision-making block for the chosen formulation."""
+    goal = Goal(scenario.goal_pos, scenario.goal_normal, scenario.goal_sliding)
+    if config.formulation == "nlp":
+        from planner.nlp import NLPDecisionMaker
+
+        return NLPDecisionMaker(scenario.robot, config, goal, scenario.agents.n_agents)
+    return DecisionMaker(scenario.robot, config, goal, scenario.agents.n_agents)
+
+
+class Simulation:
+    """One robot, one scenario, one receding-horizon run.
+
+    Args:
+        scenario: the loaded scenario.
+        options: formulation, candidate and overrides.
+        sensor: optional hook ``(step, snapshot) -> measured centres`` (noise); default: exact.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        options: RunOptions | None = None,
+        *,
+        sensor: Callable[[int, Any], np.ndarray] | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.options = options or RunOptions()
+        self.sensor = sensor
+        self.robot = scenario.robot
+        self.config = planner_config(scenario, self.options)
+        self.decision = make_decision_maker(scenario, self.config)
+        self.reset()
+
+    # -- state --------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Back to the scenario's start, at rest, with no plan."""
+        n = self.robot.n
+        self.step_index = 0
+        self.z = np.concatenate([self.scenario.q_start, np.zeros(n)])
+        self.u_prev = np.zeros(n)
+        self.plan: ReplanResult | None = None
+        self.plan_offset = 0
+        self.log = RunLog()
+        self.prediction: AgentPrediction | None = None
+        self.measured: np.ndarray | None = None
+        if self.scenario.agents.kind == "robot":
+            self.estimator: Any = JointSpaceEstimator(
+                self.scenario.dt, self.scenario.Tc, self.scenario.agents.predict_from_joints
+            )
+        else:
+            self.estimator = TaskSpaceEstimator(self.scenario.dt, self.scenario.Tc)
+        self.decision.reset()
+
+    def set_options(self, options: RunOptions) -> None:
+        """Switch formulation / candidate / S_a / k_msi; takes effect at the next replan."""
+        if options == self.options:
+            return
+        self.options = options
+        self.config = planner_config(self.scenario, options)
+        self.decision = make_decision_maker(self.scenario, self.config)
+
+    @property
+    def t(self) -> float:
+        return self.step_index * self.scenario.dt
+
+    # -- blocks -------------------------------------------------------------------------------
+
+    def _measure_and_predict(self, snapshot: Any) -> AgentPrediction:
+        """Sensor + estimation blocks (4.1)–(4.5)."""
+        agents, N = self.scenario.agents, self.config.N
+        if agents.kind == "robot":
+            q_m = agents.joint_position(self.step_index)
+            if self.sensor is not None:
+                q_m = self.sensor(self.step_index, q_m)
+            self.measured = None
+            return self.estimator.predict(q_m, N)
+        centers = snapshot.centers
+        if self.sensor is not None:
+            centers = self.sensor(self.step_index, snapshot)
+        self.measured = centers
+        return self.estimator.predict(centers, snapshot.matrices, N)
+
+    def _replan(self, snapshot: Any) -> None:
+        self.prediction = self._measure_and_predict(snapshot)
+        try:
+            result = self.decision.replan(self.z, self.u_prev, self.prediction)
+        except Exception as exc:  # the loop never dies: brake and record why
+            result = self._emergency(exc)
+        self.plan, self.plan_offset = result, 0
+        self.log.replans.append(
+            {
+                "step": self.step_index,
+                "time_s": result.time_s,
+                "linearize_s": result.linearize_s,
+                "solve_s": result.solve_s,
+                "n_safety_constraints": result.n_safety_constraints,
+                "status": result.status,
+                "fallback": result.fallback,
+                "passes": result.passes,
+            }
+        )
+
+    def _emergency(self, exc: Exception) -> ReplanResult:
+        from planner.decision import brake_inputs
+
+        n = self.robot.n
+        u = brake_inputs(self.z[n:], self.robot.acc_limit, self.config.dt, self.config.N)
+        z = rollout(self.z, u, self.config.dt)
+        return ReplanResult(
+            z=z,
+            u=u,
+            status=f"error: {type(exc).__name__}: {exc}",
+            fallback="brake",
+            n_safety_constraints=0,
+            passes=0,
+            time_s=0.0,
+            linearize_s=0.0,
+            solve_s=0.0,
+            max_si=float("nan"),
+        )
+
+    def true_safety(self, z: np.ndarray, snapshot: Any) -> tuple[float, float, float]:
+        """SI with its k_dsi·DSI and k_msi·MSI terms of the worst pair, on ground truth."""
+        n = self.robot.n
+        state = self.robot.link_state(z[:n], z[n:])
+        terms = evaluate(
+            self.robot,
+            state,
+            snapshot.centers,
+            snapshot.matrices,
+            snapshot.velocities,
+            self.config.safety,
+        )
+        return float(terms.si), float(terms.dsi_term), float(terms.msi_term)
+
+    # -- the loop -----------------------------------------------------------------------------
+
+    def step(self) -> StepRecord:
+        """Advance one control step Δt (replanning first when a measurement arrives)."""
+        snapshot = self.scenario.agents.snapshot(self.step_index)
+        if self.plan is None or self.step_index % self.config.Tc == 0:
+            self._replan(snapshot)
+        assert self.plan is not None
+        n = self.robot.n
+        if self.plan_offset < len(self.plan.u):
+            u = self.plan.u[self.plan_offset]
+        else:  # ran past the plan (never with T_c ≤ N): brake
+            u = np.clip(-self.z[n:] / self.config.dt, -self.robot.acc_limit, self.robot.acc_limit)
+        self.plan_offset += 1
+        si, dsi_t, msi_t = self.true_safety(self.z, snapshot)
+        ee = self.robot.end_effector(self.z[:n]).pos
+        rec = StepRecord(
+            t=self.t,
+            q=self.z[:n].copy(),
+            qd=self.z[n:].copy(),
+            qdd=u.copy(),
+            ee=ee.copy(),
+            si=si,
+            dsi_term=dsi_t,
+            msi_term=msi_t,
+            centers=snapshot.centers.copy(),
+            matrices=snapshot.matrices.copy(),
+            velocities=snapshot.velocities.copy(),
+            measured_centers=None if self.measured is None else np.array(self.measured),
+        )
+        self.log.steps.append(rec)
+        if self.log.steps_to_goal is None and self.at_goal(self.z):
+            self.log.steps_to_goal = self.step_index
+        self.z = rollout(self.z, u[None], self.config.dt)[0]
+        self.u_prev = u
+        self.step_index += 1
+        return rec
+
+    def at_goal(self, z: np.ndarray) -> bool:
+        n = self.robot.n
+        pos = self.robot.end_effector(z[:n]).pos
+        return bool(
+            np.linalg.norm(pos - self.scenario.goal_pos) <= GOAL_TOL
+            and np.max(np.abs(z[n:])) <= REST_TOL
+        )
+
+    def run(
+        self, max_steps: int | None = None, progress: Callable[[int], None] | None = None
+    ) -> RunLog:
+        """Run until the goal is reached (if ``stop_at_goal``) or for ``max_steps`` steps."""
+        total = max_steps or self.scenario.max_steps
+        for _ in range(total):
+            self.step()
+            if progress is not None:
+                progress(self.step_index)
+            if self.options.stop_at_goal and self.log.steps_to_goal is not None:
+                break
+        return self.log
+
+
+def summarize(log: RunLog, dt: float) -> dict[str, Any]:
+    """The ``summary`` object of log.json."""
+    qdd = np.array([s.qdd for s in log.steps])
+    jerk = np.diff(qdd, axis=0) / dt if len(qdd) > 1 else np.zeros((0,))
+    times = np.array([r["time_s"] for r in log.replans]) if log.replans else np.zeros(1)
+    return {
+        "reached_goal": log.steps_to_goal is not None,
+        "steps_to_goal": log.steps_to_goal,
+        "max_si": float(max((s.si for s in log.steps), default=0.0)),
+        "max_abs_jerk": float(np.abs(jerk).max()) if jerk.size else 0.0,
+        "replan_time_median_s": float(np.median(times)),
+        "replan_time_p99_s": float(np.percentile(times, 99)),
+        "fallbacks": int(sum(r["fallback"] is not None for r in log.replans)),
+        "n_steps": len(log.steps),
+        "n_replans": len(log.replans),
+    }
