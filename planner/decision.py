@@ -226,8 +226,7 @@ class DecisionMaker:
         N, cap, S_a = self.config.N, self._capacity, self.config.safety.S_a
         rhs = S_a - c + np.einsum("krc,kc->kr", grad, z_lin)  # (4.20) moved to G z ≤ h
         if self.config.formulation == "qp":
-            self.qp.params["G"].value = grad.reshape(N * cap, -1)
-            self.qp.params["h"].value = rhs.reshape(-1)
+            self.qp.set_safety_rows(grad, rhs)
             return N * cap
         need = max((len(r) for r in self._selected), default=0)
         if need > cap:  # grow the fixed-shape block once (one new canonicalisation)
@@ -241,8 +240,7 @@ class DecisionMaker:
         for k, rows in enumerate(self._selected):  # ≤ N short fancy-index copies
             G[k, : len(rows)] = grad[k, rows]
             h[k, : len(rows)] = rhs[k, rows]
-        self.qp.params["G"].value = G.reshape(N * cap, -1)
-        self.qp.params["h"].value = h.reshape(-1)
+        self.qp.set_safety_rows(G, h)
         return int(sum(len(r) for r in self._selected))
 
     def _shift_selection(self) -> None:

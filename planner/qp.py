@@ -17,8 +17,16 @@ from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
+import osqp
+import scipy.sparse as sp
 
 PAD_RHS = 1.0  # padding rows read 0·z ≤ 1: always satisfied, never active
+OSQP_SETTINGS: dict[str, float | int | bool] = {
+    "eps_abs": 1e-6,
+    "eps_rel": 1e-6,
+    "max_iter": 20000,
+    "polishing": True,
+}
 
 
 def discrete_model(n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -67,7 +75,6 @@ class QPProblem:
             "z_hi": cp.Parameter((N, 2 * n), name="z_hi"),
             "u_lo": cp.Parameter(n, name="u_lo"),
             "u_hi": cp.Parameter(n, name="u_hi"),
-            "G": cp.Parameter((N * capacity, 2 * n), name="G"),
             "h": cp.Parameter(N * capacity, name="h"),
         }
         orientation = weights.k_pns > 0
@@ -89,12 +96,9 @@ class QPProblem:
         jerk = cp.sum_squares(u[0] - p["u_prev"]) + cp.sum_squares(u[1:] - u[:-1])  # (4.12)
         cost += weights.k_u * jerk
 
-        # Row r of the stacked safety block belongs to step r // capacity.
-        step_of_row = np.repeat(np.arange(N), capacity)
-        select = np.zeros((N * capacity, N))
-        select[np.arange(N * capacity), step_of_row] = 1.0
-        # (G ∘ (S z)) summed over columns = row-wise m_kjiᵀ z_(k): DPP (parameter ∘ affine).
-        g_z = cp.sum(cp.multiply(p["G"], select @ z), axis=1)
+        # One (capacity × 2n) parameter block per step: G_k z_(k) (fast to canonicalise).
+        self.G = [cp.Parameter((capacity, 2 * n), name=f"G{k}") for k in range(N)]
+        g_z = cp.hstack([self.G[k] @ z[k] for k in range(N)])
         constraints = [
             z[0] == A @ p["z0"] + B @ u[0],  # (4.10b), k = 0
             z[1:] == z[:-1] @ A.T + u[1:] @ B.T,  # (4.10b), k = 1 … N−1
@@ -105,6 +109,7 @@ class QPProblem:
             g_z <= p["h"],  # (4.20)
         ]
         self.problem = cp.Problem(cp.Minimize(cost), constraints)
+        self._compiled: CompiledOSQP | None = None
         self.safety_constraint = constraints[-1]
         assert self.problem.is_dpp()
 
@@ -118,19 +123,128 @@ class QPProblem:
         """2 N N_j (Table 4.1)."""
         return 2 * self.N * self.n
 
-    def solve(self, **osqp_options: float | int | bool) -> str:
-        """Solve with OSQP, warm-started from the previous solution; returns CVXPY's status."""
-        opts = {"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000, "polish": True}
-        opts.update(osqp_options)
+    def solve(self, *, fast: bool = True) -> str:
+        """Solve with OSQP, warm-started from the previous solution; returns a CVXPY status.
+
+        ``fast`` (default) re-applies the parameters through the map CVXPY compiled once and
+        updates OSQP in place (:class:`CompiledOSQP`); ``fast=False`` goes through
+        ``Problem.solve`` (same problem data, CVXPY's own reduction chain each time).
+        """
+        if fast:
+            if self._compiled is None:
+                self._compiled = CompiledOSQP(self.problem, OSQP_SETTINGS)
+            return self._compiled.solve()
         try:
-            self.problem.solve(solver=cp.OSQP, warm_start=True, ignore_dpp=False, **opts)
+            self.problem.solve(solver=cp.OSQP, warm_start=True, **OSQP_SETTINGS)
         except cp.error.SolverError:
             return "solver_error"
         return str(self.problem.status)
 
-    def slacks(self) -> np.ndarray:
-        """Slack y_h = h − G z of every safety row (4.41), shape (N, capacity)."""
-        g = self.params["G"].value
-        z = self.z.value
-        rows = np.einsum("nrc,nc->nr", g.reshape(self.N, self.capacity, -1), z)
-        return self.params["h"].value.reshape(self.N, self.capacity) - rows
+    def set_safety_rows(self, G: np.ndarray, h: np.ndarray) -> None:
+        """Write the safety block: G (N, capacity, 2n) and h (N, capacity)."""
+        for k, param in enumerate(self.G):
+            param.value = G[k]
+        self.params["h"].value = h.reshape(-1)
+
+
+_STATUS = {
+    "solved": "optimal",
+    "solved inaccurate": "optimal_inaccurate",
+    "primal infeasible": "infeasible",
+    "primal infeasible inaccurate": "infeasible_inaccurate",
+    "dual infeasible": "unbounded",
+    "dual infeasible inaccurate": "unbounded_inaccurate",
+    "maximum iterations reached": "user_limit",
+    "run time limit reached": "user_limit",
+}
+
+
+class CompiledOSQP:
+    """OSQP fed directly from CVXPY's compiled parameter-to-data map.
+
+    CVXPY canonicalises a DPP problem once into a ``ParamQuadProg``: a sparse tensor that maps the
+    flattened parameter vector to the values of a fixed-pattern sparse matrix [A | b] (and of q).
+    ``Problem.solve`` re-applies it on every call and then rebuilds scipy matrices, OSQP's form
+    l ≤ A x ≤ u and the OSQP update through its reduction chain. This class does the same
+    arithmetic once per solve with precomputed index maps: one sparse mat-vec for [A | b], one
+    for q, a gather into OSQP's CSC layout (equalities A x = b first, then F x ≤ g, exactly as
+    CVXPY's OSQP interface orders them), ``OSQP.update`` in place, and OSQP's own warm start
+    from the last solution. Variable values are written back into the CVXPY variables.
+    """
+
+    def __init__(self, problem: cp.Problem, settings: dict[str, float | int | bool]) -> None:
+        from cvxpy.cvxcore.python import canonInterface
+
+        self._param_vector = canonInterface.get_parameter_vector
+        data, _, _ = problem.get_problem_data(cp.OSQP)
+        prog = data[cp.settings.PARAM_PROB]
+        self.prog = prog
+        self.variables = problem.variables()
+        n_eq, n_var = int(data["n_eq"]), prog.x.size
+        red = prog.reduced_A
+        red.cache(keep_zeros=False)
+        self._A_map = red.reduced_mat  # param vector -> values of [A | b] in CSC order
+        indices, indptr, shape = red.problem_data_index
+        n_rows = shape[0]
+        col = np.repeat(np.arange(shape[1]), np.diff(indptr))
+        row = np.asarray(indices)
+        in_A = col < n_var
+        order = np.lexsort((row[in_A], col[in_A]))
+        self._a_src = np.flatnonzero(in_A)[order]
+        a_rows, a_cols = row[self._a_src], col[self._a_src]
+        self._a_sign = np.where(a_rows < n_eq, 1.0, -1.0)
+        self._b_src = np.flatnonzero(~in_A)
+        self._b_rows = row[self._b_src]
+        self._n_rows, self._n_eq = n_rows, n_eq
+        counts = np.bincount(a_cols, minlength=n_var)
+        self._A_indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._A_indices = a_rows.astype(np.int64)
+        self._A_shape = (n_rows, n_var)
+        self._q_map = prog.q  # param vector -> [q; d]
+        P, *_ = prog.apply_parameters(quad_obj=True)
+        self._P = sp.csc_matrix(sp.triu(sp.csc_array(P), format="csc"))
+        self._P.sort_indices()
+        self.settings = settings
+        self.solver: osqp.OSQP | None = None
+
+    def _vector(self) -> np.ndarray:
+        prog = self.prog
+        return self._param_vector(
+            prog.total_param_size,
+            prog.param_id_to_col,
+            prog.param_id_to_size,
+            lambda pid: np.asarray(prog.id_to_param[pid].value, dtype=float),
+        )
+
+    def problem_data(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
+        """(P upper triangle, q, A, l, u) in OSQP's form for the current parameter values."""
+        pv = self._vector()
+        vals = self._A_map @ pv
+        A = sp.csc_matrix(
+            (self._a_sign * vals[self._a_src], self._A_indices, self._A_indptr), shape=self._A_shape
+        )
+        b = np.zeros(self._n_rows)
+        b[self._b_rows] = vals[self._b_src]
+        e = self._n_eq
+        lower = np.concatenate([-b[:e], np.full(self._n_rows - e, -np.inf)])
+        upper = np.concatenate([-b[:e], b[e:]])
+        q = np.asarray(self._q_map @ pv).ravel()[:-1]
+        return self._P, q, A, lower, upper
+
+    def solve(self) -> str:
+        P, q, A, lower, upper = self.problem_data()
+        if self.solver is None:
+            self.solver = osqp.OSQP()
+            self.solver.setup(P, q, A, lower, upper, verbose=False, **self.settings)
+        else:
+            self.solver.update(q=q, l=lower, u=upper, Ax=A.data)
+        res = self.solver.solve(raise_error=False)
+        status = _STATUS.get(res.info.status, "solver_error")
+        if status in ("optimal", "optimal_inaccurate"):
+            values = self.prog.split_solution(res.x)
+            for var in self.variables:
+                var.value = values[var.id]
+        else:
+            for var in self.variables:
+                var.value = None
+        return status
