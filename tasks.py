@@ -31,8 +31,6 @@ def _run(*cmd: str | Path) -> int:
 
 def setup(extras: str) -> None:
     """Create .venv and (re)install when pyproject.toml changed since the last install."""
-    if sys.version_info < (3, 11):
-        sys.exit(f"ellipsafe needs Python >= 3.11; this is {sys.version.split()[0]}")
     if not PY.exists():
         print("creating .venv ...", flush=True)
         venv.EnvBuilder(with_pip=True).create(VENV)
@@ -48,6 +46,8 @@ def setup(extras: str) -> None:
 
 
 def main() -> None:
+    if sys.version_info < (3, 11):  # noqa: UP036 (this script may be run by any python3)
+        sys.exit(f"ellipsafe needs Python >= 3.11; this is {sys.version.split()[0]}")
     job, *rest = sys.argv[1:] or ["demo"]
     if job == "setup":
         setup("test")

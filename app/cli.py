@@ -1,4 +1,4 @@
-"""The ``ellipsafe`` command line: ``run`` (headless), ``serve`` (browser demo), ``bench``, ``sweep``.
+"""The ``ellipsafe`` command line: ``run`` (headless), ``serve`` (browser demo) and more.
 
 Bad input (a file, an argument) prints one line naming what is wrong and exits with code 2.
 """
@@ -36,10 +36,10 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from planner.scenario import load_scenario
     from tqdm import tqdm
 
     from app.report import log_document, write_run
-    from planner.scenario import load_scenario
     from planner.simulation import RunOptions, Simulation, summarize
 
     scenario = load_scenario(args.scenario)
@@ -51,7 +51,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     with tqdm(total=total, desc=f"{scenario.name} {args.formulation}", unit="step") as bar:
         sim.run(total, progress=lambda _k: bar.update(1))
     doc = log_document(sim)
-    out = args.out or Path("runs") / f"{scenario.name}_{args.formulation}_c{sim.config.safety.candidate}"
+    out = (
+        args.out
+        or Path("runs") / f"{scenario.name}_{args.formulation}_c{sim.config.safety.candidate}"
+    )
     write_run(out, doc)
     if args.plots:
         from app.plots import write_plots

@@ -129,7 +129,7 @@ class DecisionMaker:
         if config.formulation not in ("qp", "qps"):
             raise ValueError(f"DecisionMaker handles qp and qps, not {config.formulation!r}")
         self.robot, self.config, self.goal, self.n_agents = robot, config, goal, n_agents
-        n, N = robot.n, config.N
+        N = config.N
         self.n_rows = 2 * robot.n_ell * n_agents  # candidate rows per step
         self._capacity = self.n_rows if config.formulation == "qp" else min(self.n_rows, 16)
         self.qp = self._build(self._capacity)
@@ -192,7 +192,7 @@ class DecisionMaker:
     def _safety_rows(
         self, z_lin: np.ndarray, pred: AgentPrediction
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Constant terms c (N, R) and gradients m (N, R, 2n) of all candidate rows (4.21)/(4.22)."""
+        """Constants c (N, R) and gradients m (N, R, 2n) of all candidate rows, (4.21)/(4.22)."""
         n = self.robot.n
         state = self.robot.link_state(z_lin[:, :n], z_lin[:, n:])
         terms = evaluate(
@@ -244,7 +244,7 @@ class DecisionMaker:
         return int(sum(len(r) for r in self._selected))
 
     def _shift_selection(self) -> None:
-        """Move last replan's almost-active rows T_c steps earlier; new tail steps inherit the last."""
+        """Move the almost-active rows T_c steps earlier; new tail steps inherit the last one."""
         Tc, N = self.config.Tc, self.config.N
         sel = self._selected[Tc:] or [np.zeros(0, int)]
         self._selected = sel + [sel[-1]] * (N - len(sel))
@@ -263,7 +263,7 @@ class DecisionMaker:
     def replan(self, z0: np.ndarray, u_prev: np.ndarray, pred: AgentPrediction) -> ReplanResult:
         """One replan from the current state z_(0) and the last applied input u_(−1)."""
         t_start = time.perf_counter()
-        cfg, n = self.config, self.robot.n
+        cfg = self.config
         S_a = cfg.safety.S_a
         lin_s = solve_s = 0.0
         if cfg.formulation == "qps":
@@ -272,7 +272,7 @@ class DecisionMaker:
         p = self.qp.params
         status, n_rows, passes = "not_solved", 0, 0
         best: tuple[np.ndarray, np.ndarray, float] | None = None
-        for passes in range(1, cfg.max_passes + 1):  # noqa: B007
+        for passes in range(1, cfg.max_passes + 1):
             t0 = time.perf_counter()
             self._objective_params(z0, z_lin)
             c, grad = self._safety_rows(z_lin, pred)

@@ -216,7 +216,9 @@ class CompiledOSQP:
             lambda pid: np.asarray(prog.id_to_param[pid].value, dtype=float),
         )
 
-    def problem_data(self) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
+    def problem_data(
+        self,
+    ) -> tuple[sp.csc_matrix, np.ndarray, sp.csc_matrix, np.ndarray, np.ndarray]:
         """(P upper triangle, q, A, l, u) in OSQP's form for the current parameter values."""
         pv = self._vector()
         vals = self._A_map @ pv

@@ -1,0 +1,118 @@
+"""The QP (4.37) in CVXPY: dynamics, bounds, padding rows, the fast OSQP path, no recompilation."""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from planner.qp import PAD_RHS, QPProblem, QPWeights, discrete_model
+
+N, n, m, CAP = 6, 3, 3, 5
+
+
+def _filled(rng: np.random.Generator, *, orientation: bool = True) -> QPProblem:
+    qp = QPProblem(
+        n=n, m=m, N=N, dt=0.01, capacity=CAP,
+        weights=QPWeights(k_p=100.0, k_pns=0.04 if orientation else 0.0, k_u=0.0025),
+    )  # fmt: skip
+    _randomize(qp, rng)
+    return qp
+
+
+def _randomize(qp: QPProblem, rng: np.random.Generator) -> None:
+    p = qp.params
+    for key in ("a_pe", "a_pn", "a_ps"):
+        if key in p:
+            p[key].value = rng.normal(size=m) * 0.1
+    for key in ("B_pe", "B_pn", "B_ps"):
+        if key in p:
+            p[key].value = rng.normal(size=(m, (N - 1) * n))
+    p["z0"].value = rng.normal(size=2 * n) * 0.05
+    p["u_prev"].value = rng.normal(size=n)
+    p["z_lo"].value = -np.ones((N, 2 * n))
+    p["z_hi"].value = np.ones((N, 2 * n))
+    p["u_lo"].value = -20 * np.ones(n)
+    p["u_hi"].value = 20 * np.ones(n)
+    G = 0.3 * rng.normal(size=(N, CAP, 2 * n))
+    G[:, -1] = 0.0  # a padding row per step
+    h = np.abs(rng.normal(size=(N, CAP))) + 0.05
+    h[:, -1] = PAD_RHS
+    qp.set_safety_rows(G, h)
+
+
+def test_solution_satisfies_dynamics_bounds_and_rows() -> None:
+    qp = _filled(np.random.default_rng(1))
+    assert qp.solve() == "optimal"
+    z, u = qp.z.value, qp.u.value
+    A, B = discrete_model(n, 0.01)
+    z_prev = np.vstack([qp.params["z0"].value, z[:-1]])
+    np.testing.assert_allclose(z, z_prev @ A.T + u @ B.T, atol=1e-6)
+    assert np.all(np.abs(u) <= 20 + 1e-6)
+    assert np.all(np.abs(z) <= 1 + 1e-6)
+    G = np.stack([g.value for g in qp.G])
+    lhs = np.einsum("krc,kc->kr", G, z)
+    assert np.all(lhs <= qp.params["h"].value.reshape(N, CAP) + 1e-5)
+
+
+@pytest.mark.parametrize("orientation", [True, False])
+def test_fast_path_matches_plain_cvxpy(orientation: bool) -> None:
+    rng = np.random.default_rng(2)
+    qp = _filled(rng, orientation=orientation)
+    solved = 0
+    for _ in range(6):
+        _randomize(qp, rng)
+        status = qp.solve(fast=True)
+        fast = None if qp.u.value is None else (qp.u.value.copy(), qp.z.value.copy())
+        assert qp.solve(fast=False) == status  # same data, same OSQP: same outcome
+        if status == "optimal":
+            solved += 1
+            np.testing.assert_allclose(fast[0], qp.u.value, atol=1e-4)
+            np.testing.assert_allclose(fast[1], qp.z.value, atol=1e-6)
+    assert solved >= 4
+
+
+def test_problem_data_equals_cvxpy_data() -> None:
+    """The fast path's (P, q, A, l, u) are CVXPY's own problem data for the same parameters."""
+    rng = np.random.default_rng(3)
+    qp = _filled(rng)
+    qp.solve(fast=True)
+    _randomize(qp, rng)
+    P, q, A, _lower, upper = qp._compiled.problem_data()
+    data, _, _ = qp.problem.get_problem_data(cp.OSQP)
+    A_ref = np.vstack([data["A"].toarray(), data["F"].toarray()])
+    np.testing.assert_allclose(A.toarray(), A_ref, atol=1e-12)
+    np.testing.assert_allclose(q, data["q"], atol=1e-12)
+    np.testing.assert_allclose(upper, np.concatenate([data["b"], data["G"]]), atol=1e-12)
+    np.testing.assert_allclose(P.toarray(), np.triu(data["P"].toarray()), atol=1e-12)
+
+
+def test_no_recanonicalization_per_replan(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(4)
+    qp = _filled(rng)
+    assert qp.solve() == "optimal"  # compiles once
+    calls = []
+    original = cp.Problem.get_problem_data
+
+    def counting(self, *a, **kw):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return original(self, *a, **kw)
+
+    monkeypatch.setattr(cp.Problem, "get_problem_data", counting)
+    for _ in range(5):
+        _randomize(qp, rng)
+        assert qp.solve() == "optimal"
+    assert calls == []
+
+
+def test_padding_rows_never_bind() -> None:
+    rng = np.random.default_rng(5)
+    qp = _filled(rng)
+    G = np.zeros((N, CAP, 2 * n))
+    qp.set_safety_rows(G, np.full((N, CAP), PAD_RHS))
+    assert qp.solve() == "optimal"
+    u_pad = qp.u.value.copy()
+    # The same problem with the safety block removed entirely.
+    plain = cp.Problem(qp.problem.objective, qp.problem.constraints[:-1])
+    plain.solve(solver=cp.OSQP, eps_abs=1e-8, eps_rel=1e-8)
+    np.testing.assert_allclose(u_pad, qp.u.value, atol=1e-3)
