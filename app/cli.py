@@ -36,10 +36,10 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from planner.scenario import load_scenario
     from tqdm import tqdm
 
     from app.report import log_document, write_run
+    from planner.scenario import load_scenario
     from planner.simulation import RunOptions, Simulation, summarize
 
     scenario = load_scenario(args.scenario)
