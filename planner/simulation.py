@@ -130,10 +130,14 @@ class Simulation:
         self.log = RunLog()
         self.prediction: AgentPrediction | None = None
         self.measured: np.ndarray | None = None
-        if self.scenario.agents.kind == "robot":
-            self.estimator: Any = JointSpaceEstimator(
-                self.scenario.dt, self.scenario.Tc, self.scenario.agents.predict_from_joints
-            )
+        agents = self.scenario.agents
+        if agents.kind == "robot":
+
+            def through_fk(q_m: np.ndarray, qd_m: np.ndarray) -> tuple[np.ndarray, ...]:
+                centers, matrices = agents.ellipsoids_from_joints(q_m)
+                return centers, matrices, agents.ellipsoid_velocities(q_m, qd_m)
+
+            self.estimator: Any = JointSpaceEstimator(self.scenario.dt, self.scenario.Tc, through_fk)
         else:
             self.estimator = TaskSpaceEstimator(self.scenario.dt, self.scenario.Tc)
         self.decision.reset()
