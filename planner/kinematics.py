@@ -62,6 +62,24 @@ class Chain:
     _k: np.ndarray
     _k2: np.ndarray
 
+    def __post_init__(self) -> None:
+        # Caches derived from the fields (not part of the constructor).
+        k4 = np.zeros((self.n, 4, 4))
+        k4[:, :3, :3] = self._k
+        k24 = np.zeros((self.n, 4, 4))
+        k24[:, :3, :3] = self._k2
+        lin_s = self.joint_offset @ k4
+        lin_c = self.joint_offset @ k24
+        object.__setattr__(self, "_lin_b", self.joint_offset + lin_c)
+        object.__setattr__(self, "_lin_s", lin_s)
+        object.__setattr__(self, "_lin_c", lin_c)
+        serial = bool(np.array_equal(self.joint_parent, np.arange(self.n) - 1))
+        object.__setattr__(self, "_serial", serial)
+        axis_z = bool(np.allclose(self.joint_axis, [0.0, 0.0, 1.0], atol=0.0))
+        object.__setattr__(self, "_axis_z", axis_z)
+        object.__setattr__(self, "_upper_tri", np.triu(np.ones((self.n, self.n))))
+        object.__setattr__(self, "_strict_lower", np.tril(np.ones((self.n, self.n)), -1))
+
     @property
     def n(self) -> int:
         """Number of actuated joints."""
@@ -77,7 +95,10 @@ class Chain:
         path = Path(path)
         try:
             urdf = yourdfpy.URDF.load(
-                str(path), build_scene_graph=False, load_meshes=False, build_collision_scene_graph=False
+                str(path),
+                build_scene_graph=False,
+                load_meshes=False,
+                build_collision_scene_graph=False,
             )
         except Exception as exc:  # yourdfpy raises several types on bad XML
             raise SpecError(f"{path}: cannot parse URDF ({exc})") from exc
@@ -125,7 +146,9 @@ class Chain:
                 elif joint.type == "fixed":
                     child_anc, child_off = anc, offset @ origin
                 else:
-                    raise SpecError(f"{path}: joint {joint.name!r} has unsupported type {joint.type}")
+                    raise SpecError(
+                        f"{path}: joint {joint.name!r} has unsupported type {joint.type}"
+                    )
                 link_names.append(joint.child)
                 link_joint.append(child_anc)
                 link_offset.append(child_off)
@@ -167,35 +190,94 @@ class Chain:
             raise SpecError(f"unknown link {name!r}; links: {', '.join(self.link_names)}") from None
 
     def joint_frames(self, q: np.ndarray) -> np.ndarray:
-        """World pose of every joint's frame after its rotation, shape (..., n, 4, 4)."""
+        """World pose of every joint's frame after its rotation, shape (..., n, 4, 4).
+
+        Joint j's frame is T_p · offset_j · R(q_j) with T_p its parent joint's frame (the base for
+        p = −1).
+        """
         q = np.asarray(q, dtype=float)
         batch = q.shape[:-1]
+        n = self.n
+        # Rodrigues folded into the fixed offsets: offset · R(θ) = B + sinθ·S − cosθ·C.
         s, c = np.sin(q)[..., None, None], np.cos(q)[..., None, None]
-        rot = np.eye(3) + s * self._k + (1.0 - c) * self._k2  # (..., n, 3, 3)
-        local = np.broadcast_to(self.joint_offset, (*batch, self.n, 4, 4)).copy()
-        local[..., :3, :3] = self.joint_offset[:, :3, :3] @ rot
-        out = np.empty((*batch, self.n, 4, 4))
-        for j in range(self.n):  # the chain product is sequential by nature
-            p = self.joint_parent[j]
-            out[..., j, :, :] = local[..., j, :, :] if p < 0 else out[..., p, :, :] @ local[..., j, :, :]
+        local = self._lin_b + s * self._lin_s - c * self._lin_c  # (..., n, 4, 4)
+        frames = np.empty((*batch, n, 4, 4))
+        for j in range(n):  # the chain product is sequential by nature; parents come first
+            p = j - 1 if self._serial else self.joint_parent[j]
+            if p < 0:
+                frames[..., j, :, :] = local[..., j, :, :]
+            else:
+                np.matmul(frames[..., p, :, :], local[..., j, :, :], out=frames[..., j, :, :])
+        return frames
+
+    def frames_ext(self, q: np.ndarray) -> np.ndarray:
+        """The base frame (identity) followed by :meth:`joint_frames`, shape (..., n + 1, 4, 4).
+
+        Index ``j + 1`` is joint j, index 0 the base, so ``link_joint + 1`` indexes a link's
+        nearest actuated ancestor frame without a special case for links fixed to the base.
+        """
+        frames = self.joint_frames(q)
+        out = np.empty((*frames.shape[:-3], self.n + 1, 4, 4))
+        out[..., 0, :, :] = np.eye(4)
+        out[..., 1:, :, :] = frames
         return out
 
     def link_poses(self, joint_frames: np.ndarray, links: np.ndarray | list[int]) -> np.ndarray:
-        """World poses of the given links from :meth:`joint_frames`, shape (..., len(links), 4, 4)."""
+        """World poses of the given links from :meth:`joint_frames`, (..., len(links), 4, 4)."""
         links = np.asarray(links, dtype=int)
         anc = self.link_joint[links]
         base = np.broadcast_to(np.eye(4), (*joint_frames.shape[:-3], len(links), 4, 4))
-        frames = np.where((anc >= 0)[:, None, None], joint_frames[..., np.maximum(anc, 0), :, :], base)
+        frames = np.where(
+            (anc >= 0)[:, None, None], joint_frames[..., np.maximum(anc, 0), :, :], base
+        )
         return frames @ self.link_offset[links]
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """World pose of every link, shape (..., L, 4, 4), in the order of ``link_names``."""
-        return self.link_poses(self.joint_frames(q), np.arange(len(self.link_names)))
+        return self.frames_ext(q)[..., self.link_joint + 1, :, :] @ self.link_offset
 
     def axes_origins(self, joint_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World axes z_k and origins o_k of the joints, each (..., n, 3)."""
-        z = np.einsum("...ab,...b->...a", joint_frames[..., :3, :3], self.joint_axis)
+        if self._axis_z:
+            z = joint_frames[..., :3, 2]
+        else:
+            z = np.einsum("...ab,...b->...a", joint_frames[..., :3, :3], self.joint_axis)
         return z, joint_frames[..., :3, 3]
+
+
+# skew(v) = v @ _SKEW reshaped to 3×3: [[0, −v2, v1], [v2, 0, −v0], [−v1, v0, 0]].
+_SKEW = np.zeros((3, 9))
+_SKEW[2, 1], _SKEW[1, 2], _SKEW[2, 3] = -1.0, 1.0, 1.0
+_SKEW[0, 5], _SKEW[1, 6], _SKEW[0, 7] = -1.0, -1.0, 1.0
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Skew matrices [v]× with [v]× w = v × w, shape (..., 3, 3) from (..., 3)."""
+    return (v @ _SKEW).reshape(*v.shape[:-1], 3, 3)
+
+
+# Index permutations for a × b = a[P1] b[P2] − a[P2] b[P1] (np.cross is slow on small arrays).
+_P1 = np.array([1, 2, 0])
+_P2 = np.array([2, 0, 1])
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b over the last axis (length 3), broadcasting; a fast np.cross for small arrays."""
+    return a[..., _P1] * b[..., _P2] - a[..., _P2] * b[..., _P1]
+
+
+def jacobian_columns(z: np.ndarray, o: np.ndarray, moves: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Columns z_k × (x − o_k) of the position Jacobian of points x, shape (..., n, 3).
+
+    The transpose of :func:`point_jacobian` (joints on the second-to-last axis), the layout the
+    kinematics works in internally.
+
+    Args:
+        z, o: joint axes and origins, (..., n, 3), broadcast against x's batch.
+        moves: (..., n) boolean or 0/1, which joints move the link of each point.
+        x: world points, (..., 3).
+    """
+    return cross(z, x[..., None, :] - o) * moves[..., None]
 
 
 def point_jacobian(z: np.ndarray, o: np.ndarray, moves: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -206,27 +288,46 @@ def point_jacobian(z: np.ndarray, o: np.ndarray, moves: np.ndarray, x: np.ndarra
         moves: (..., n) boolean, which joints move the link of each point.
         x: world points, (..., 3).
     """
-    cols = np.cross(z, x[..., None, :] - o) * moves[..., None]  # (..., n, 3)
-    return np.swapaxes(cols, -1, -2)
+    return np.swapaxes(jacobian_columns(z, o, moves, x), -1, -2)
+
+
+def velocity_columns(
+    z: np.ndarray, cols: np.ndarray, qd: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity ẋ = J q̇ and the columns of ∂ẋ/∂q of points rigidly attached to links.
+
+    With J_j = z_j × (p − o_j): ∂J_j/∂q_k = z_k × J_j for k ≤ j (joint k precedes j in the chain)
+    and z_j × J_k for k > j, so column k of ∂(J q̇)/∂q is
+
+        z_k × S_k + ω_k × J_k,   S_k = Σ_{j≥k} q̇_j J_j,   ω_k = Σ_{j<k} q̇_j z_j,
+
+    O(n) cross products instead of O(n²). Serial chains only (joint order = chain order).
+
+    Args:
+        z: joint axes (..., n, 3), broadcast against the points' batch.
+        cols: Jacobian columns (..., n, 3) (zero for joints not moving the point), as from
+            :func:`jacobian_columns`.
+        qd: joint velocities (..., n), broadcast against z's batch (without the points' axes).
+
+    Returns:
+        ``(vel, dcols)``: ẋ (..., 3) and the columns of ∂ẋ/∂q (..., n, 3).
+    """
+    n = z.shape[-2]
+    up = qd[..., None, :] * np.triu(np.ones((n, n)))  # [k, j] = q̇_j for j ≥ k
+    lo = qd[..., None, :] * np.tril(np.ones((n, n)), -1)  # [k, j] = q̇_j for j < k
+    s = up @ cols  # (..., n, 3): S_k
+    omega = lo @ z  # (..., n, 3): ω_k
+    return s[..., 0, :], cross(z, s) + cross(omega, cols)
 
 
 def velocity_jacobian_dq(z: np.ndarray, jac: np.ndarray, qd: np.ndarray) -> np.ndarray:
     """∂(J(q) q̇)/∂q for a point rigidly attached to a link, shape (..., 3, n).
 
-    With J_j = z_j × (p − o_j): ∂J_j/∂q_k = z_k × J_j for k ≤ j (joint k precedes j in the chain)
-    and z_j × J_k for k > j. Serial chains only (joint order = chain order).
+    See :func:`velocity_columns` for the formula. Serial chains only (joint order = chain order).
 
     Args:
         z: joint axes (..., n, 3).
         jac: the point's position Jacobian (..., 3, n) (zero columns for joints not moving it).
         qd: joint velocities (..., n).
     """
-    n = z.shape[-2]
-    cols = np.swapaxes(jac, -1, -2)  # (..., n, 3): J_j
-    # cross[..., k, j, :] = z_k × J_j
-    cross = np.cross(z[..., :, None, :], cols[..., None, :, :])
-    k_le_j = np.triu(np.ones((n, n), dtype=bool))  # [k, j] with k <= j
-    # For k > j use z_j × J_k = cross[..., j, k] (transpose of the first two axes).
-    d = np.where(k_le_j[..., None], cross, np.swapaxes(cross, -2, -3))  # (..., k, j, 3)
-    out = np.einsum("...kja,...j->...ak", d, qd)
-    return out
+    return np.swapaxes(velocity_columns(z, np.swapaxes(jac, -1, -2), qd)[1], -1, -2)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.exceptions import SpecError
-from planner.kinematics import Chain, point_jacobian, velocity_jacobian_dq
+from planner.kinematics import Chain, jacobian_columns, skew
 from planner.paths import ROBOTS_DIR
 
 
@@ -113,35 +113,106 @@ class Robot:
     def qd_limit(self) -> np.ndarray:
         return self.chain.velocity
 
-    def link_state(self, q: np.ndarray, qd: np.ndarray) -> LinkState:
-        """Ellipsoid coordinates and their derivatives at configurations ``q``, ``qd`` (..., n)."""
-        m = self.task_dim
-        frames = self.chain.joint_frames(q)
-        z, o = self.chain.axes_origins(frames)
-        poses = self.chain.link_poses(frames, self.ell_link)  # (..., N_e, 4, 4)
-        rot3 = poses[..., :3, :3]
-        center3 = np.einsum("...ab,...b->...a", rot3, self.ell_origin) + poses[..., :3, 3]
-        moves = self.chain.moves[self.ell_link]  # (N_e, n)
-        jac3 = point_jacobian(z[..., None, :, :], o[..., None, :, :], moves, center3)
-        qd = np.asarray(qd, dtype=float)
-        vel3 = np.einsum("...ean,...n->...ea", jac3, qd)
-        dvel3 = velocity_jacobian_dq(z[..., None, :, :], jac3, qd[..., None, :])
-        rot = rot3[..., :m, :m]
-        inv_l2 = 1.0 / self.ell_radii**2  # (N_e, m)
-        Q = np.einsum("...ab,...b,...cb->...ac", rot, inv_l2, rot)
-        return LinkState(
-            center=center3[..., :m],
+    def __post_init__(self) -> None:
+        # Caches (not constructor arguments). The poses of the ellipsoid coordinates and of
+        # ee_link are one gather of joint frames times one fixed offset each; the points whose
+        # Jacobians are needed are the N_e ellipsoid origins, then x_e, x_n, x_s of ee_link.
+        chain = self.chain
+        ne = len(self.ell_link)
+        shift = np.broadcast_to(np.eye(4), (ne, 4, 4)).copy()
+        shift[:, :3, 3] = self.ell_origin
+        links = np.append(self.ell_link, self.ee_link)
+        offsets = np.concatenate(
+            [chain.link_offset[self.ell_link] @ shift, chain.link_offset[[self.ee_link]]]
+        )
+        moves = np.concatenate(
+            [chain.moves[self.ell_link], np.repeat(chain.moves[[self.ee_link]], 3, 0)]
+        )
+        # x_e, x_e + n̂, x_e + ŝ as homogeneous columns in the ee_link frame.
+        ee_h = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+        object.__setattr__(self, "_pose_frame", chain.link_joint[links])
+        object.__setattr__(self, "_pose_on_base", bool(chain.link_joint[links].min() < 0))
+        object.__setattr__(self, "_pose_offset", offsets)
+        object.__setattr__(self, "_ee_h", ee_h)
+        object.__setattr__(self, "_pt_moves", moves.T[:, None, :].astype(float))  # (n, 1, P)
+        object.__setattr__(self, "_ell_moves", chain.moves[self.ell_link].astype(float))
+        object.__setattr__(self, "_inv_l2", 1.0 / self.ell_radii**2)
+
+    def _kinematics(
+        self, q: np.ndarray, qd: np.ndarray | None
+    ) -> tuple[LinkState | None, EndEffector]:
+        """One forward-kinematics pass for the ellipsoid coordinates and the end-effector.
+
+        Internally the Jacobian columns of all P = N_e + 3 points are held joint-major,
+        (..., n, 3, P), so that J = Z_k x_p − z_k × o_k (Z_k the skew matrix of z_k), the
+        suffix sums S_k and ∂ẋ/∂q of :func:`~planner.kinematics.velocity_columns` are single
+        matrix products over all points.
+        """
+        chain, m, ne, n = self.chain, self.task_dim, self.n_ell, self.n
+        q = np.asarray(q, dtype=float)
+        batch = q.shape[:-1]
+        frames = chain.joint_frames(q)
+        z, o = chain.axes_origins(frames)
+        if self._pose_on_base:  # some pose is fixed to the base
+            frames = np.concatenate([np.broadcast_to(np.eye(4), (*batch, 1, 4, 4)), frames], -3)
+            poses = frames[..., self._pose_frame + 1, :, :] @ self._pose_offset
+        else:
+            poses = frames[..., self._pose_frame, :, :] @ self._pose_offset  # (..., N_e+1, 4, 4)
+        pts = np.concatenate(
+            [np.swapaxes(poses[..., :ne, :3, 3], -1, -2), poses[..., ne, :3, :] @ self._ee_h],
+            axis=-1,
+        )  # (..., 3, P)
+        npts = pts.shape[-1]
+        zs = skew(z)  # (..., n, 3, 3)
+        zxo = zs @ o[..., None]  # (..., n, 3, 1)
+        cols = (zs.reshape(*batch, 3 * n, 3) @ pts).reshape(*batch, n, 3, npts)
+        cols = (cols - zxo) * self._pt_moves  # (..., n, 3, P)
+        jac = np.swapaxes(cols, -1, -3)  # (..., P, 3, n)
+        rot = poses[..., ne, :3, :3]
+        ee = EndEffector(
+            pos=pts[..., :m, ne],
+            normal_pt=pts[..., :m, ne + 1],
+            sliding_pt=pts[..., :m, ne + 2],
+            jac=jac[..., ne, :m, :],
+            jac_n=jac[..., ne + 1, :m, :],
+            jac_s=jac[..., ne + 2, :m, :],
             rotation=rot,
-            Q=Q,
-            jac=jac3[..., :m, :],
-            vel=vel3[..., :m],
-            dvel_dq=dvel3[..., :m, :],
+        )
+        if qd is None:
+            return None, ee
+        if not chain._serial:
+            raise SpecError(f"{self.urdf_path}: ∂ẋ/∂q is implemented for serial chains only")
+        qd = np.asarray(qd, dtype=float)
+        up = qd[..., None, :] * chain._upper_tri  # [k, j] = q̇_j for j ≥ k
+        lo = qd[..., None, :] * chain._strict_lower  # [k, j] = q̇_j for j < k
+        s = (up @ cols.reshape(*batch, n, 3 * npts)).reshape(*batch, n, 3, npts)  # S_k
+        omega = (lo @ zs.reshape(*batch, n, 9)).reshape(*batch, n, 3, 3)  # skew(ω_k)
+        dcols = zs @ s + omega @ cols  # (..., n, 3, P)
+        rot_e = poses[..., :ne, :m, :m]
+        state = LinkState(
+            center=np.swapaxes(pts[..., :m, :ne], -1, -2),
+            rotation=rot_e,
+            Q=(rot_e * self._inv_l2[..., None, :]) @ np.swapaxes(rot_e, -1, -2),
+            jac=jac[..., :ne, :m, :],
+            vel=np.swapaxes(s[..., 0, :m, :ne], -1, -2),
+            dvel_dq=np.swapaxes(dcols[..., :m, :ne], -1, -3),
             z=z,
             o=o,
         )
+        return state, ee
+
+    def link_state(self, q: np.ndarray, qd: np.ndarray) -> LinkState:
+        """Ellipsoid coordinates and their derivatives at configurations ``q``, ``qd`` (..., n)."""
+        state, _ = self._kinematics(q, _like(qd, q))
+        return state  # type: ignore[return-value]
+
+    def kinematics(self, q: np.ndarray, qd: np.ndarray) -> tuple[LinkState, EndEffector]:
+        """:meth:`link_state` and :meth:`end_effector` from one forward-kinematics pass."""
+        state, ee = self._kinematics(q, _like(qd, q))
+        return state, ee  # type: ignore[return-value]
 
     def jacobian_at(self, state: LinkState, x: np.ndarray) -> np.ndarray:
-        """Position Jacobians at world points x (..., N_e, m) rigidly attached to each ellipsoid's link.
+        """Position Jacobians at world points x (..., N_e, m) fixed to each ellipsoid's link.
 
         Used by the envelope-theorem gradient of d² (the tangent point x_t moves with the link).
         Returns (..., N_e, m, n).
@@ -149,32 +220,20 @@ class Robot:
         m = self.task_dim
         if m == 2:  # lift planar points into the plane of the links (z = the origin's height)
             x = np.concatenate([x, np.zeros((*x.shape[:-1], 1))], axis=-1)
-        moves = self.chain.moves[self.ell_link]
-        jac = point_jacobian(state.z[..., None, :, :], state.o[..., None, :, :], moves, x)
-        return jac[..., :m, :]
+        cols = jacobian_columns(
+            state.z[..., None, :, :], state.o[..., None, :, :], self._ell_moves, x
+        )
+        return np.swapaxes(cols[..., :m], -1, -2)
 
     def end_effector(self, q: np.ndarray) -> EndEffector:
         """End-effector position, frame and the Jacobians of (4.23)–(4.36)."""
-        m = self.task_dim
-        frames = self.chain.joint_frames(q)
-        z, o = self.chain.axes_origins(frames)
-        pose = self.chain.link_poses(frames, [self.ee_link])[..., 0, :, :]
-        rot = pose[..., :3, :3]
-        pts = np.stack(
-            [pose[..., :3, 3], pose[..., :3, 3] + rot[..., :, 0], pose[..., :3, 3] + rot[..., :, 1]],
-            axis=-2,
-        )  # (..., 3 points, 3)
-        moves = self.chain.moves[self.ee_link]
-        jac = point_jacobian(z[..., None, :, :], o[..., None, :, :], moves, pts)
-        return EndEffector(
-            pos=pts[..., 0, :m],
-            normal_pt=pts[..., 1, :m],
-            sliding_pt=pts[..., 2, :m],
-            jac=jac[..., 0, :m, :],
-            jac_n=jac[..., 1, :m, :],
-            jac_s=jac[..., 2, :m, :],
-            rotation=rot,
-        )
+        return self._kinematics(q, None)[1]
+
+
+def _like(qd: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """q̇ as float, broadcast to the shape of q when it differs."""
+    qd = np.asarray(qd, dtype=float)
+    return qd if qd.shape == np.shape(q) else np.broadcast_to(qd, np.shape(q))
 
 
 def _number_list(path: Path, key: str, value: object, length: int | None = None) -> np.ndarray:
@@ -210,7 +269,9 @@ def load_robot(name_or_path: str | Path) -> Robot:
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"{path}: TOML syntax error: {exc}") from None
 
-    def get(key: str, kind: type | tuple[type, ...], table: dict = data, prefix: str = "") -> object:
+    def get(
+        key: str, kind: type | tuple[type, ...], table: dict = data, prefix: str = ""
+    ) -> object:
         if key not in table:
             raise SpecError(f"{path}: missing key {prefix}{key}")
         value = table[key]
