@@ -17,13 +17,13 @@ One replan (section 4.5):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from planner.agents import AgentPrediction
 from planner.qp import PAD_RHS, QPProblem, QPWeights, discrete_model
-from planner.robot import Robot
+from planner.robot import LinkState, Robot
 from planner.safety import SafetyParams, evaluate
 
 
@@ -49,6 +49,11 @@ class PlannerConfig:
         safety: k_dsi, k_msi, S_a, candidate.
         formulation: ``"qp"``, ``"qps"`` or ``"nlp"``.
         qps_threshold: slack below which a row counts as almost active (0.1, section 4.6).
+        rows: how each safety inequality is expanded (4.20): ``"thesis"`` linearises
+            g_a = k_dsi·DSI and g_b of (4.16)/(4.19) as (4.21)/(4.22) do; ``"scaled"`` linearises
+            the same feasible set written as k_dsi/S_a − d² ≤ 0 and p − c_msi(d²) ≤ 0 (the
+            form of (6.41)–(6.42)), which is exact in q̇ and avoids the vanishing gradient of
+            p|p| at p = 0 (a robot at rest would otherwise see no momentum constraint).
         max_passes: verification passes (solve, check the true SI, re-linearise).
         violation_tol: how far above S_a the true SI of an accepted plan may be.
     """
@@ -63,6 +68,7 @@ class PlannerConfig:
     qps_threshold: float = 0.1
     max_passes: int = 4
     violation_tol: float = 1e-4
+    rows: str = "scaled"
 
 
 @dataclass(frozen=True)
@@ -115,11 +121,44 @@ def brake_inputs(qd: np.ndarray, acc_limit: np.ndarray, dt: float, N: int) -> np
     return u
 
 
-@dataclass
-class _Selection:
-    """QPS row selection: rows[k] = indices into the 2·N_e·N_o candidate rows of step k."""
+SOFT_PENALTY = 1e4  # exact L1 penalty of the evasive soft QP
+C_MSI_MIN = 1e-3  # m/s: floor of c_msi in the derivative of its square root
 
-    rows: list[np.ndarray] = field(default_factory=list)
+
+def _momentum_bound(d2: np.ndarray, sp: SafetyParams) -> tuple[np.ndarray, np.ndarray]:
+    """c_msi of (6.42) and dc_msi/dd².
+
+    With p > 0 the momentum rows are equivalent to p ≤ c_msi: candidate 1 (4.16b)
+    k_dsi/d² + k_msi p²/d² ≤ S_a ⇔ p ≤ √((S_a d² − k_dsi)/k_msi) (given (4.16a));
+    candidate 2 (4.19b) k_msi p²/d² ≤ S_a ⇔ p ≤ √(S_a d²/k_msi).
+    """
+    inner = sp.S_a * d2 - (sp.k_dsi if sp.candidate == 1 else 0.0)
+    c = np.sqrt(np.maximum(inner, 0.0) / sp.k_msi)
+    dc = sp.S_a / (2.0 * sp.k_msi * np.maximum(c, C_MSI_MIN))
+    return c, dc
+
+
+def momentum_gradient(
+    robot: Robot, state: LinkState, centers: np.ndarray, velocities: np.ndarray
+) -> np.ndarray:
+    """∂p_ji/∂z of (3.11) with z = (q, q̇), shape (..., N_e, N_o, 2n).
+
+    ∂p/∂q̇ = M J_cᵀ u and ∂p/∂q = M [(∂ẋ_c/∂q)ᵀ u + J_cᵀ w], w = −(Δv − (Δv·u) u)/‖x_o − c‖,
+    Δv = ẋ_c − ẋ_o; u := 0 where x_o = c (p := 0 there).
+    """
+    rel = centers[..., None, :, :] - state.center[..., :, None, :]  # (..., N_e, N_o, m)
+    dist = np.linalg.norm(rel, axis=-1, keepdims=True)
+    safe = np.where(dist > 0, dist, 1.0)
+    u = np.where(dist > 0, rel / safe, 0.0)
+    dv = state.vel[..., :, None, :] - velocities[..., None, :, :]
+    w = -(dv - np.sum(dv * u, axis=-1, keepdims=True) * u) / safe
+    w = np.where(dist > 0, w, 0.0)
+    mass = robot.mass[:, None, None]
+    dq = np.einsum("...eom,...emn->...eon", u, state.dvel_dq) + np.einsum(
+        "...eom,...emn->...eon", w, state.jac
+    )
+    dqd = np.einsum("...eom,...emn->...eon", u, state.jac)
+    return mass * np.concatenate([dq, dqd], axis=-1)
 
 
 class DecisionMaker:
@@ -137,6 +176,14 @@ class DecisionMaker:
         self.z_hi = np.concatenate([robot.q_upper, robot.qd_limit])
         self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (z, u) of the last plan
         self._selected: list[np.ndarray] = [np.zeros(0, int) for _ in range(N)]
+        self._margin = np.zeros((N, self.n_rows))
+        self._soft: QPProblem | None = None
+        # Trust bound ε (4.39)–(4.40) per state entry: on q always; on q̇ only for the thesis
+        # rows, since the scaled rows and J_p (4.24) are exactly linear in q̇.
+        n = robot.n
+        self._trust = np.concatenate(
+            [np.ones(n), np.ones(n) if config.rows == "thesis" else np.full(n, np.inf)]
+        )
         self.rebuilds = 0
 
     # -- construction -------------------------------------------------------------------------
@@ -152,6 +199,7 @@ class DecisionMaker:
         """Forget the previous plan and the QPS selection."""
         self.prev = None
         self._selected = [np.zeros(0, int) for _ in range(self.config.N)]
+        self._margin = np.zeros((self.config.N, self.n_rows))
 
     # -- one replan ---------------------------------------------------------------------------
 
@@ -191,25 +239,54 @@ class DecisionMaker:
 
     def _safety_rows(
         self, z_lin: np.ndarray, pred: AgentPrediction
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Constants c (N, R) and gradients m (N, R, 2n) of all candidate rows, (4.21)/(4.22)."""
-        n = self.robot.n
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Values c (N, R), gradients m (N, R, 2n) and bounds (N, R) of every candidate row.
+
+        Row r of step k reads c_kr + m_krᵀ (z_(k) − z_k^0) ≤ bound_kr: (4.20) with (4.21)/(4.22)
+        (``rows="thesis"``, bound S_a) or the scaled form (bound 0 or −k_dsi/S_a).
+        """
+        n, N, sp = self.robot.n, self.config.N, self.config.safety
         state = self.robot.link_state(z_lin[:, :n], z_lin[:, n:])
         terms = evaluate(
-            self.robot,
-            state,
-            pred.centers,
-            pred.matrices,
-            pred.velocities,
-            self.config.safety,
-            gradients=True,
+            self.robot, state, pred.centers, pred.matrices, pred.velocities, sp, gradients=True
         )
-        N = self.config.N
-        c = np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
-        grad = np.concatenate(
-            [terms.grad_a.reshape(N, -1, 2 * n), terms.grad_b.reshape(N, -1, 2 * n)], axis=1
+        if self.config.rows == "thesis":
+            c = np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
+            grad = np.concatenate(
+                [terms.grad_a.reshape(N, -1, 2 * n), terms.grad_b.reshape(N, -1, 2 * n)], axis=1
+            )
+            return c, grad, np.full_like(c, sp.S_a)
+        # ∂d² from ∂(k_dsi/d²_e) = −k_dsi ∂d²/d²_e² (exact, also where d² is floored).
+        d2e = np.maximum(terms.d2, sp.d2_floor)
+        grad_d2 = -terms.grad_a * (d2e**2 / sp.k_dsi)[..., None]
+        grad_p = momentum_gradient(self.robot, state, pred.centers, pred.velocities)
+        c_msi, dc_dd2 = _momentum_bound(terms.d2, sp)
+        c_a, g_a = -terms.d2, -grad_d2
+        c_b = terms.p - c_msi
+        g_b = grad_p - dc_dd2[..., None] * grad_d2
+        c = np.concatenate([c_a.reshape(N, -1), c_b.reshape(N, -1)], axis=1)
+        grad = np.concatenate([g_a.reshape(N, -1, 2 * n), g_b.reshape(N, -1, 2 * n)], axis=1)
+        bound = np.concatenate(
+            [np.full((N, c_a[0].size), -sp.k_dsi / sp.S_a), np.zeros((N, c_b[0].size))], axis=1
         )
-        return c, grad
+        return c, grad, bound
+
+    def _safety_rows_values(
+        self, z: np.ndarray, pred: AgentPrediction
+    ) -> tuple[np.ndarray, None, np.ndarray]:
+        """Row values and bounds (as in :meth:`_safety_rows`) without gradients."""
+        n, N, sp = self.robot.n, len(z), self.config.safety
+        state = self.robot.link_state(z[:, :n], z[:, n:])
+        t = evaluate(self.robot, state, pred.centers[:N], pred.matrices[:N], pred.velocities[:N], sp)
+        if self.config.rows == "thesis":
+            c = np.concatenate([t.g_a.reshape(N, -1), t.g_b.reshape(N, -1)], axis=1)
+            return c, None, np.full_like(c, sp.S_a)
+        c_msi, _ = _momentum_bound(t.d2, sp)
+        c_a, c_b = -t.d2.reshape(N, -1), (t.p - c_msi).reshape(N, -1)
+        bound = np.concatenate(
+            [np.full_like(c_a, -sp.k_dsi / sp.S_a), np.zeros_like(c_b)], axis=1
+        )
+        return np.concatenate([c_a, c_b], axis=1), None, bound
 
     def true_rows(self, z: np.ndarray, pred: AgentPrediction) -> np.ndarray:
         """Nonlinear constraint values g (N, R) of every candidate row along a plan."""
@@ -221,10 +298,16 @@ class DecisionMaker:
         )  # fmt: skip
         return np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
 
-    def _fill_safety(self, c: np.ndarray, grad: np.ndarray, z_lin: np.ndarray) -> int:
-        """Write the selected rows into G, h; returns the number of real (non-padding) rows."""
-        N, cap, S_a = self.config.N, self._capacity, self.config.safety.S_a
-        rhs = S_a - c + np.einsum("krc,kc->kr", grad, z_lin)  # (4.20) moved to G z ≤ h
+    def _fill_safety(
+        self, c: np.ndarray, grad: np.ndarray, bound: np.ndarray, z_lin: np.ndarray
+    ) -> int:
+        """Write the selected rows into G, h; returns the number of real (non-padding) rows.
+
+        Row (k, r) reads m_krᵀ z_(k) ≤ bound − b_kr − c_kr + m_krᵀ z_k^0: (4.20) with a back-off
+        b_kr ≥ 0 that is zero until the true SI of a solution exceeded S_a in that row.
+        """
+        N, cap = self.config.N, self._capacity
+        rhs = bound - self._margin - c + np.einsum("krc,kc->kr", grad, z_lin)
         if self.config.formulation == "qp":
             self.qp.set_safety_rows(grad, rhs)
             return N * cap
@@ -249,6 +332,13 @@ class DecisionMaker:
         sel = self._selected[Tc:] or [np.zeros(0, int)]
         self._selected = sel + [sel[-1]] * (N - len(sel))
 
+    def _shift_margin(self) -> None:
+        """Carry the back-offs T_c steps earlier (the tail inherits the last step), halved."""
+        Tc = self.config.Tc
+        keep = self._margin[Tc:] if Tc < len(self._margin) else self._margin[-1:]
+        tail = np.repeat(keep[-1:], len(self._margin) - len(keep), 0)
+        self._margin = 0.5 * np.concatenate([keep, tail])
+
     def _select_from(self, g: np.ndarray, *, union: bool = False) -> None:
         """Section 4.6: keep rows whose slack S_a − g is at most the threshold.
 
@@ -268,46 +358,55 @@ class DecisionMaker:
         lin_s = solve_s = 0.0
         if cfg.formulation == "qps":
             self._shift_selection()
+        self._shift_margin()
         z_lin = self.linearization_point(z0)
+        eps = cfg.epsilon
         p = self.qp.params
         status, n_rows, passes = "not_solved", 0, 0
         best: tuple[np.ndarray, np.ndarray, float] | None = None
         for passes in range(1, cfg.max_passes + 1):
             t0 = time.perf_counter()
             self._objective_params(z0, z_lin)
-            c, grad = self._safety_rows(z_lin, pred)
+            c, grad, bound = self._safety_rows(z_lin, pred)
             if cfg.formulation == "qps" and passes == 1 and self.prev is None:
-                self._select_from(c)  # first replan: select from the linearisation point
-            n_rows = self._fill_safety(c, grad, z_lin)
+                # first replan: select from the SI at the linearisation point
+                self._select_from(self.true_rows(z_lin, pred))
+            n_rows = self._fill_safety(c, grad, bound, z_lin)
             p = self.qp.params
             p["z0"].value = z0
             p["u_prev"].value = u_prev
-            p["z_lo"].value = np.maximum(self.z_lo, z_lin - cfg.epsilon)
-            p["z_hi"].value = np.minimum(self.z_hi, z_lin + cfg.epsilon)
+            p["z_lo"].value = np.maximum(self.z_lo, z_lin - eps * self._trust)
+            p["z_hi"].value = np.minimum(self.z_hi, z_lin + eps * self._trust)
             t1 = time.perf_counter()
             status = self.qp.solve()
             t2 = time.perf_counter()
             lin_s += t1 - t0
             solve_s += t2 - t1
-            if status not in ("optimal", "optimal_inaccurate") or self.qp.u.value is None:
+            if self.qp.u.value is None:
                 break
-            u = np.asarray(self.qp.u.value)
-            z = rollout(z0, u, cfg.dt)  # exact states of the inputs (removes solver tolerance)
-            g = self.true_rows(z, pred)
-            worst = float(g.max()) if g.size else 0.0
+            z, u, worst, g = self._candidate(z0, np.asarray(self.qp.u.value), pred)
             if cfg.formulation == "qps":
                 self._select_from(g, union=passes > 1 or worst > S_a + cfg.violation_tol)
             if best is None or worst < best[2]:
                 best = (z, u, worst)
             if worst <= S_a + cfg.violation_tol:
                 break
-            z_lin = z  # re-linearise around the new plan (violated rows are selected above)
+            # Verification failed: back off the violated rows by their excess, re-linearise
+            # around the new plan and halve the trust region (a trust-region SQP step).
+            violated = g > S_a
+            c_new, _, bound_new = self._safety_rows_values(z, pred)
+            excess = np.maximum(c_new - bound_new, 0.0)
+            self._margin = np.where(violated, self._margin + 1.5 * excess, self._margin)
+            z_lin = z
+            eps *= 0.5
         result_z: np.ndarray
         fallback = None
         if best is not None and best[2] <= S_a + cfg.violation_tol:
             result_z, result_u, max_si = best
         else:
+            t0 = time.perf_counter()
             result_z, result_u, max_si, fallback = self._fallback(z0, pred)
+            solve_s += time.perf_counter() - t0
             status = f"{status}->{fallback}"
         self.prev = (result_z, result_u)
         return ReplanResult(
@@ -323,21 +422,59 @@ class DecisionMaker:
             max_si=max_si,
         )
 
+    def _candidate(
+        self, z0: np.ndarray, u: np.ndarray, pred: AgentPrediction
+    ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+        """Exact states of inputs u (clipped to their bounds), the worst true SI row and g.
+
+        A plan leaving the state bounds counts as infinitely unsafe.
+        """
+        u = np.clip(u, -self.robot.acc_limit, self.robot.acc_limit)
+        z = rollout(z0, u, self.config.dt)  # exact states of the inputs (no solver tolerance)
+        g = self.true_rows(z, pred)
+        inside = np.all((z >= self.z_lo - 1e-6) & (z <= self.z_hi + 1e-6))
+        worst = (float(g.max()) if g.size else 0.0) if inside else float("inf")
+        return z, u, worst, g
+
     def _fallback(
         self, z0: np.ndarray, pred: AgentPrediction
     ) -> tuple[np.ndarray, np.ndarray, float, str]:
-        """Keep the previous plan if it is still safe, otherwise brake as hard as allowed."""
+        """No verified plan: keep the previous plan if it is still safe; otherwise take the
+        safer (by the predicted SI) of braking at the largest deceleration the limits allow
+        and the evasive plan of the soft-constrained QP (least violation of the same rows)."""
         cfg, n = self.config, self.robot.n
+        S_a = cfg.safety.S_a
         if self.prev is not None:
             z_prev, u_prev = self.prev
             u = u_prev[cfg.Tc :]
             tail = brake_inputs(z_prev[-1, n:], self.robot.acc_limit, cfg.dt, cfg.N - len(u))
-            u = np.concatenate([u, tail])
-            z = rollout(z0, u, cfg.dt)
-            g = self.true_rows(z, pred)
-            inside = np.all((z >= self.z_lo - 1e-9) & (z <= self.z_hi + 1e-9))
-            if inside and g.max() <= cfg.safety.S_a + cfg.violation_tol:
-                return z, u, float(g.max()), "kept_previous"
-        u = brake_inputs(z0[n:], self.robot.acc_limit, cfg.dt, cfg.N)
-        z = rollout(z0, u, cfg.dt)
-        return z, u, float(self.true_rows(z, pred).max()), "brake"
+            z, u, worst, _ = self._candidate(z0, np.concatenate([u, tail]), pred)
+            if worst <= S_a + cfg.violation_tol:
+                return z, u, worst, "kept_previous"
+        z_b, u_b, worst_b, _ = self._candidate(
+            z0, brake_inputs(z0[n:], self.robot.acc_limit, cfg.dt, cfg.N), pred
+        )
+        evade = self._evade(z0, pred)
+        if evade is not None and evade[2] < worst_b:
+            return evade[0], evade[1], evade[2], "evade"
+        return z_b, u_b, worst_b, "brake"
+
+    def _evade(
+        self, z0: np.ndarray, pred: AgentPrediction
+    ) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """Solve the soft-constrained twin of the last QP (same parameter values)."""
+        if self._soft is None or self._soft.capacity != self.qp.capacity:
+            r, c = self.robot, self.config
+            self._soft = QPProblem(
+                n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=self.qp.capacity,
+                weights=c.weights, soft_penalty=SOFT_PENALTY,
+            )  # fmt: skip
+        for key, param in self.qp.params.items():
+            self._soft.params[key].value = param.value
+        for mine, theirs in zip(self._soft.G, self.qp.G, strict=True):
+            mine.value = theirs.value
+        self._soft.solve()
+        if self._soft.u.value is None:
+            return None
+        z, u, worst, _ = self._candidate(z0, np.asarray(self._soft.u.value), pred)
+        return z, u, worst

@@ -56,16 +56,32 @@ class QPProblem:
         dt: control period Δt.
         capacity: safety rows per horizon step.
         weights: objective weights (fixed at build time: changing them rebuilds the problem).
+        soft_penalty: if given, the safety rows become G z ≤ h + σ, σ ≥ 0 with the exact L1
+            penalty ``soft_penalty``·Σσ: the problem is always feasible and its solution
+            violates the rows as little as it can (the evasive fallback when (4.37) has none).
     """
 
     def __init__(
-        self, *, n: int, m: int, N: int, dt: float, capacity: int, weights: QPWeights
+        self,
+        *,
+        n: int,
+        m: int,
+        N: int,
+        dt: float,
+        capacity: int,
+        weights: QPWeights,
+        soft_penalty: float | None = None,
     ) -> None:
         self.n, self.m, self.N, self.dt, self.capacity = n, m, N, dt, capacity
         self.weights = weights
         A, B = discrete_model(n, dt)
+        Bw = B / dt  # z_(k+1) = A_d z_(k) + (B_d / Δt) w_(k)
         self.z = cp.Variable((N, 2 * n), name="z")
-        self.u = cp.Variable((N, n), name="u")
+        # The inputs are carried as velocity increments w_(k) = Δt u_(k) (rad/s, the scale of
+        # q̇): the same problem, far better conditioned for OSQP than accelerations whose
+        # dynamics coefficients are Δt²/2 = 5e-5. ``u`` is the expression w / Δt.
+        self.w = cp.Variable((N, n), name="w")
+        self.u = self.w / dt
         p = {
             "z0": cp.Parameter(2 * n, name="z0"),
             "u_prev": cp.Parameter(n, name="u_prev"),
@@ -85,7 +101,7 @@ class QPProblem:
                 p[key] = cp.Parameter((m, (N - 1) * n), name=key)
         self.params = p
 
-        z, u = self.z, self.u
+        z, w = self.z, self.w
         qd_mid = cp.reshape(z[: N - 1, n:], ((N - 1) * n,), order="C")  # q̇_(1) … q̇_(N−1)
         e_p = p["a_pe"] + dt * (p["B_pe"] @ qd_mid)  # (4.24)
         cost = weights.k_p * cp.sum_squares(e_p)  # (4.28)
@@ -93,21 +109,26 @@ class QPProblem:
             e_n = p["a_pn"] - p["a_pe"] + dt * ((p["B_pn"] - p["B_pe"]) @ qd_mid)  # (4.31)
             e_s = p["a_ps"] - p["a_pe"] + dt * ((p["B_ps"] - p["B_pe"]) @ qd_mid)  # (4.32)
             cost += weights.k_p * weights.k_pns * (cp.sum_squares(e_n) + cp.sum_squares(e_s))
-        jerk = cp.sum_squares(u[0] - p["u_prev"]) + cp.sum_squares(u[1:] - u[:-1])  # (4.12)
-        cost += weights.k_u * jerk
+        jerk = cp.sum_squares(w[0] - dt * p["u_prev"]) + cp.sum_squares(w[1:] - w[:-1])
+        cost += (weights.k_u / dt**2) * jerk  # (4.12) with u = w / Δt
 
         # One (capacity × 2n) parameter block per step: G_k z_(k) (fast to canonicalise).
         self.G = [cp.Parameter((capacity, 2 * n), name=f"G{k}") for k in range(N)]
         g_z = cp.hstack([self.G[k] @ z[k] for k in range(N)])
         constraints = [
-            z[0] == A @ p["z0"] + B @ u[0],  # (4.10b), k = 0
-            z[1:] == z[:-1] @ A.T + u[1:] @ B.T,  # (4.10b), k = 1 … N−1
+            z[0] == A @ p["z0"] + Bw @ w[0],  # (4.10b), k = 0
+            z[1:] == z[:-1] @ A.T + w[1:] @ Bw.T,  # (4.10b), k = 1 … N−1
             z >= p["z_lo"],  # (4.39)
             z <= p["z_hi"],  # (4.40)
-            u >= np.ones((N, 1)) @ cp.reshape(p["u_lo"], (1, n), order="C"),  # (4.10d)
-            u <= np.ones((N, 1)) @ cp.reshape(p["u_hi"], (1, n), order="C"),
-            g_z <= p["h"],  # (4.20)
+            w >= dt * (np.ones((N, 1)) @ cp.reshape(p["u_lo"], (1, n), order="C")),  # (4.10d)
+            w <= dt * (np.ones((N, 1)) @ cp.reshape(p["u_hi"], (1, n), order="C")),
         ]
+        if soft_penalty is None:
+            constraints.append(g_z <= p["h"])  # (4.20)
+        else:
+            sigma = cp.Variable(N * capacity, name="sigma")
+            constraints += [g_z <= p["h"] + sigma, sigma >= 0]
+            cost += soft_penalty * cp.sum(sigma)
         self.problem = cp.Problem(cp.Minimize(cost), constraints)
         self._compiled: CompiledOSQP | None = None
         self.safety_constraint = constraints[-1]
@@ -242,7 +263,11 @@ class CompiledOSQP:
             self.solver.update(q=q, l=lower, u=upper, Ax=A.data)
         res = self.solver.solve(raise_error=False)
         status = _STATUS.get(res.info.status, "solver_error")
-        if status in ("optimal", "optimal_inaccurate"):
+        # An unconverged iterate is still returned: the caller verifies every candidate plan
+        # on the true SI and the bounds, so a usable iterate is not thrown away.
+        if status in ("optimal", "optimal_inaccurate", "user_limit") and np.all(
+            np.isfinite(res.x)
+        ):
             values = self.prog.split_solution(res.x)
             for var in self.variables:
                 var.value = values[var.id]

@@ -146,7 +146,7 @@ def two_link_hrc() -> str:
         "# 0.15, 0.03, long axis along x) the hands. The right hand reaches from the body into\n"
         "# the robot's path; the left hand's centre starts at (0.65, -0.22), moves along -x until\n"
         "# its leftmost point reaches x = 0.3 (centre 0.45), pauses and returns (minimum-jerk\n"
-        "# segments: a bell-shaped speed, peak 0.47 m/s, Fig. 2.8). While it is out, E is not\n"
+        "# segments: a bell-shaped speed, out at peak 0.19 m/s, Fig. 2.8). While it is out, E is not\n"
         "# collision-free for either elbow branch: the robot has to back off and wait.\n"
         "[agents]\n" + kv("kind", "human") + kv("model", "ellipsoids")
     )
@@ -161,10 +161,10 @@ def two_link_hrc() -> str:
     text += "keyframes = [  # [t (s), x, y]: rest, reach out, pause, back\n"
     for row in (
         [0.0, 0.65, -0.22],
-        [0.8, 0.65, -0.22],
-        [1.6, 0.45, -0.22],
-        [2.2, 0.45, -0.22],
-        [3.0, 0.65, -0.22],
+        [0.5, 0.65, -0.22],
+        [2.5, 0.45, -0.22],
+        [2.9, 0.45, -0.22],
+        [3.9, 0.65, -0.22],
     ):
         text += f"  {fmt(row)},\n"
     text += "]\n"

@@ -126,7 +126,7 @@ def test_two_link_goal_is_blocked_only_while_the_left_hand_is_out(scenarios):
     d2 = np.array([min_d2(scn, scn.q_goal, int(k)).min() for k in steps])
     blocked = steps[d2 < 1.0] * scn.dt
     assert blocked.size  # the hand reaches into E: the robot has to back off and wait ...
-    assert blocked.min() > 0.8 and blocked.max() < 3.0  # ... but only while it is out
+    assert blocked.min() > 0.5 and blocked.max() < 3.9  # ... but only while it is out
 
 
 def test_master_robots_release_the_goal(scenarios):
