@@ -201,7 +201,7 @@ BAD = [
     (HRC, "radii = [0.06, 0.06]", "radii = [-0.06, 0.06]", "agents.ellipsoids[0].radii"),
     (HRC, "radii = [0.06, 0.06]", "radii = [0.06, inf]", "agents.ellipsoids[0].radii: must be f"),
     (HRC, "center = [0.82, -0.18]", "", "agents.ellipsoids[0].center: give exactly one"),
-    (HRC, "[0.8, 0.65, -0.22]", "[0.0, 0.65, -0.22]", "agents.ellipsoids[7].keyframes: keyframe"),
+    (HRC, "[0.5, 0.65, -0.22]", "[0.0, 0.65, -0.22]", "agents.ellipsoids[7].keyframes: keyframe"),
     (HRC, 'name = "body_2"', 'name = "body_1"', "agents.ellipsoids: duplicate ellipsoid names"),
     (HRC, 'left_hand = ["left_hand"]', 'left_hand = ["left_paw"]', "agents.groups.left_hand"),
     ("itri_hrc", "forearm = 0.26", "forearm = 0.0", "agents.skeleton.forearm: must be positive"),
