@@ -25,11 +25,22 @@ class AgentPrediction:
         centers: (N, N_o, m).
         matrices: (N, N_o, m, m).
         velocities: (N, N_o, m), the centre velocities ẋ_oi used by the MSI (3.11).
+        chance_matrices: optional inflated matrices (N, N_o, m, m) for chance constraints: the
+            planner then keeps d² ≥ k_dsi/S_a to these ellipsoids, (6.31)–(6.33).
+        momentum_margin: optional (N, N_o) term Φ⁻¹(1 − α) σ_p/M_j added to p_ji in the momentum
+            rows, (6.44): p + M_j·margin ≤ c_msi.
     """
 
     centers: np.ndarray
     matrices: np.ndarray
     velocities: np.ndarray
+    chance_matrices: np.ndarray | None = None
+    momentum_margin: np.ndarray | None = None
+
+    @property
+    def planning_matrices(self) -> np.ndarray:
+        """The agent matrices the safety rows use: inflated under chance constraints."""
+        return self.matrices if self.chance_matrices is None else self.chance_matrices
 
 
 class TaskSpaceEstimator:

@@ -138,6 +138,13 @@ def _momentum_bound(d2: np.ndarray, sp: SafetyParams) -> tuple[np.ndarray, np.nd
     return c, dc
 
 
+def _momentum_margin(robot: Robot, pred: AgentPrediction, N: int) -> np.ndarray | float:
+    """M_j Φ⁻¹(1 − α) σ_p of (6.44) per (k, j, i), or 0 without chance constraints."""
+    if pred.momentum_margin is None:
+        return 0.0
+    return robot.mass[None, :, None] * pred.momentum_margin[:N, None, :]
+
+
 def momentum_gradient(
     robot: Robot, state: LinkState, centers: np.ndarray, velocities: np.ndarray
 ) -> np.ndarray:
@@ -248,7 +255,13 @@ class DecisionMaker:
         n, N, sp = self.robot.n, self.config.N, self.config.safety
         state = self.robot.link_state(z_lin[:, :n], z_lin[:, n:])
         terms = evaluate(
-            self.robot, state, pred.centers, pred.matrices, pred.velocities, sp, gradients=True
+            self.robot,
+            state,
+            pred.centers,
+            pred.planning_matrices,
+            pred.velocities,
+            sp,
+            gradients=True,
         )
         if self.config.rows == "thesis":
             c = np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
@@ -262,7 +275,7 @@ class DecisionMaker:
         grad_p = momentum_gradient(self.robot, state, pred.centers, pred.velocities)
         c_msi, dc_dd2 = _momentum_bound(terms.d2, sp)
         c_a, g_a = -terms.d2, -grad_d2
-        c_b = terms.p - c_msi
+        c_b = terms.p - c_msi + _momentum_margin(self.robot, pred, len(z_lin))
         g_b = grad_p - dc_dd2[..., None] * grad_d2
         c = np.concatenate([c_a.reshape(N, -1), c_b.reshape(N, -1)], axis=1)
         grad = np.concatenate([g_a.reshape(N, -1, 2 * n), g_b.reshape(N, -1, 2 * n)], axis=1)
@@ -277,15 +290,15 @@ class DecisionMaker:
         """Row values and bounds (as in :meth:`_safety_rows`) without gradients."""
         n, N, sp = self.robot.n, len(z), self.config.safety
         state = self.robot.link_state(z[:, :n], z[:, n:])
-        t = evaluate(self.robot, state, pred.centers[:N], pred.matrices[:N], pred.velocities[:N], sp)
+        P = pred.planning_matrices[:N]
+        t = evaluate(self.robot, state, pred.centers[:N], P, pred.velocities[:N], sp)
         if self.config.rows == "thesis":
             c = np.concatenate([t.g_a.reshape(N, -1), t.g_b.reshape(N, -1)], axis=1)
             return c, None, np.full_like(c, sp.S_a)
         c_msi, _ = _momentum_bound(t.d2, sp)
-        c_a, c_b = -t.d2.reshape(N, -1), (t.p - c_msi).reshape(N, -1)
-        bound = np.concatenate(
-            [np.full_like(c_a, -sp.k_dsi / sp.S_a), np.zeros_like(c_b)], axis=1
-        )
+        c_b = t.p - c_msi + _momentum_margin(self.robot, pred, N)
+        c_a, c_b = -t.d2.reshape(N, -1), c_b.reshape(N, -1)
+        bound = np.concatenate([np.full_like(c_a, -sp.k_dsi / sp.S_a), np.zeros_like(c_b)], axis=1)
         return np.concatenate([c_a, c_b], axis=1), None, bound
 
     def true_rows(self, z: np.ndarray, pred: AgentPrediction) -> np.ndarray:
@@ -293,7 +306,7 @@ class DecisionMaker:
         n, N = self.robot.n, len(z)
         state = self.robot.link_state(z[:, :n], z[:, n:])
         terms = evaluate(
-            self.robot, state, pred.centers[:N], pred.matrices[:N], pred.velocities[:N],
+            self.robot, state, pred.centers[:N], pred.planning_matrices[:N], pred.velocities[:N],
             self.config.safety,
         )  # fmt: skip
         return np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)

@@ -80,7 +80,7 @@ class NLPDecisionMaker(DecisionMaker):
         z = (self.Phi @ z0 + self.Gam @ U).reshape(N, 2 * n)
         state = self.robot.link_state(z[:, :n], z[:, n:])
         t = evaluate(
-            self.robot, state, pred.centers, pred.matrices, pred.velocities, cfg.safety,
+            self.robot, state, pred.centers, pred.planning_matrices, pred.velocities, cfg.safety,
             gradients=True,
         )  # fmt: skip
         g = np.concatenate([t.g_a.reshape(N, -1), t.g_b.reshape(N, -1)], axis=1)  # (N, R)
