@@ -137,7 +137,9 @@ class Simulation:
                 centers, matrices = agents.ellipsoids_from_joints(q_m)
                 return centers, matrices, agents.ellipsoid_velocities(q_m, qd_m)
 
-            self.estimator: Any = JointSpaceEstimator(self.scenario.dt, self.scenario.Tc, through_fk)
+            self.estimator: Any = JointSpaceEstimator(
+                self.scenario.dt, self.scenario.Tc, through_fk
+            )
         else:
             self.estimator = TaskSpaceEstimator(self.scenario.dt, self.scenario.Tc)
         self.decision.reset()
