@@ -49,6 +49,10 @@ class PlannerConfig:
         safety: k_dsi, k_msi, S_a, candidate.
         formulation: ``"qp"``, ``"qps"`` or ``"nlp"``.
         qps_threshold: slack below which a row counts as almost active (0.1, section 4.6).
+        backoff: with the scaled rows, the linearised rows are kept this far inside their
+            bound (d² ≥ k_dsi/S_a + backoff, p ≤ c_msi − backoff·√(S_a/k_msi)) so that the
+            curvature the linearisation ignores rarely carries the true SI above S_a; the
+            verification still checks the true SI against S_a itself.
         rows: how each safety inequality is expanded (4.20): ``"thesis"`` linearises
             g_a = k_dsi·DSI and g_b of (4.16)/(4.19) as (4.21)/(4.22) do; ``"scaled"`` linearises
             the same feasible set written as k_dsi/S_a − d² ≤ 0 and p − c_msi(d²) ≤ 0 (the
@@ -69,6 +73,7 @@ class PlannerConfig:
     max_passes: int = 4
     violation_tol: float = 1e-4
     rows: str = "scaled"
+    backoff: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -279,10 +284,7 @@ class DecisionMaker:
         g_b = grad_p - dc_dd2[..., None] * grad_d2
         c = np.concatenate([c_a.reshape(N, -1), c_b.reshape(N, -1)], axis=1)
         grad = np.concatenate([g_a.reshape(N, -1, 2 * n), g_b.reshape(N, -1, 2 * n)], axis=1)
-        bound = np.concatenate(
-            [np.full((N, c_a[0].size), -sp.k_dsi / sp.S_a), np.zeros((N, c_b[0].size))], axis=1
-        )
-        return c, grad, bound
+        return c, grad, self._scaled_bounds(N, c_a[0].size)
 
     def _safety_rows_values(
         self, z: np.ndarray, pred: AgentPrediction
@@ -298,8 +300,18 @@ class DecisionMaker:
         c_msi, _ = _momentum_bound(t.d2, sp)
         c_b = t.p - c_msi + _momentum_margin(self.robot, pred, N)
         c_a, c_b = -t.d2.reshape(N, -1), c_b.reshape(N, -1)
-        bound = np.concatenate([np.full_like(c_a, -sp.k_dsi / sp.S_a), np.zeros_like(c_b)], axis=1)
-        return np.concatenate([c_a, c_b], axis=1), None, bound
+        return np.concatenate([c_a, c_b], axis=1), None, self._scaled_bounds(N, c_a.shape[1])
+
+    def _scaled_bounds(self, N: int, n_pairs: int) -> np.ndarray:
+        """Bounds of the scaled rows, (N, 2·n_pairs): −k_dsi/S_a − b and −b·√(S_a/k_msi)."""
+        sp, b = self.config.safety, self.config.backoff
+        return np.concatenate(
+            [
+                np.full((N, n_pairs), -sp.k_dsi / sp.S_a - b),
+                np.full((N, n_pairs), -b * np.sqrt(sp.S_a / sp.k_msi)),
+            ],
+            axis=1,
+        )
 
     def true_rows(self, z: np.ndarray, pred: AgentPrediction) -> np.ndarray:
         """Nonlinear constraint values g (N, R) of every candidate row along a plan."""
@@ -379,12 +391,12 @@ class DecisionMaker:
         best: tuple[np.ndarray, np.ndarray, float] | None = None
         for passes in range(1, cfg.max_passes + 1):
             t0 = time.perf_counter()
-            self._objective_params(z0, z_lin)
             c, grad, bound = self._safety_rows(z_lin, pred)
             if cfg.formulation == "qps" and passes == 1 and self.prev is None:
                 # first replan: select from the SI at the linearisation point
                 self._select_from(self.true_rows(z_lin, pred))
-            n_rows = self._fill_safety(c, grad, bound, z_lin)
+            n_rows = self._fill_safety(c, grad, bound, z_lin)  # may grow (rebuild) the QPS block
+            self._objective_params(z0, z_lin)
             p = self.qp.params
             p["z0"].value = z0
             p["u_prev"].value = u_prev
@@ -445,7 +457,9 @@ class DecisionMaker:
         u = np.clip(u, -self.robot.acc_limit, self.robot.acc_limit)
         z = rollout(z0, u, self.config.dt)  # exact states of the inputs (no solver tolerance)
         g = self.true_rows(z, pred)
-        inside = np.all((z >= self.z_lo - 1e-6) & (z <= self.z_hi + 1e-6))
+        inside = np.all((z >= self.z_lo - 1e-6) & (z <= self.z_hi + 1e-6)) and np.all(
+            np.isfinite(g)
+        )
         worst = (float(g.max()) if g.size else 0.0) if inside else float("inf")
         return z, u, worst, g
 

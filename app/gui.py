@@ -1,0 +1,289 @@
+"""The control panel of the browser demo: GUI handles wired to the app's actions.
+
+Every control does something (no placeholders). Each callback is guarded: an exception is
+reported in the panel's message line and never reaches viser's thread pool. Numbers outside their
+range are refused with a message, and the field goes back to the value in effect once typing
+pauses.
+
+Folders of the control panel (docked right): *Simulation* (scenario, run controls, speed, resume
+script), *Planner* (SI candidate, formulation, S_a, k_msi), *View* and *Status*; the *Live plots*
+have a panel of their own, docked left. Sensor-noise controls will get their
+own folder between *Planner* and *View* (see :meth:`ControlPanel._build_planner`).
+"""
+
+from __future__ import annotations
+
+import functools
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+RUN_BUTTONS = ("Play", "Pause", "Step", "Reset")
+CANDIDATES = {"1 (3.14)": 1, "2 (3.16)": 2}
+FORMULATIONS = {"QPS": "qps", "QP": "qp"}  # NLP does not keep up in real time: offline only
+S_A_RANGE = (0.1, 10.0)
+K_MSI_RANGE = (0.1, 500.0)  # SafetyParams needs k_msi > 0
+SPEED_RANGE = (0.1, 2.0)
+PLOT_PANEL_WIDTH = 400  # px
+CONTROL_PANEL_WIDTH = 340  # px
+REVERT_DELAY_S = 1.0  # a refused number goes back to the value in effect after this pause
+
+
+class Actions(Protocol):
+    """What the panel asks of the app (all thread-safe)."""
+
+    def select_scenario(self, name: str) -> None: ...
+    def play(self) -> None: ...
+    def pause(self) -> None: ...
+    def step_once(self) -> None: ...
+    def reset(self) -> None: ...
+    def set_speed(self, speed: float) -> None: ...
+    def resume_script(self) -> None: ...
+    def set_candidate(self, candidate: int) -> None: ...
+    def set_formulation(self, formulation: str) -> None: ...
+    def set_S_a(self, value: float) -> None: ...
+    def set_k_msi(self, value: float) -> None: ...
+    def set_show_ellipsoids(self, visible: bool) -> None: ...
+    def set_show_contours(self, visible: bool) -> None: ...
+    def report(self, message: str, *, error: bool = False) -> None: ...
+
+
+@dataclass(frozen=True)
+class PanelValues:
+    """Values the panel shows for a scenario (its defaults, or the options in effect)."""
+
+    scenario: str
+    candidate: int
+    formulation: str
+    S_a: float
+    k_msi: float
+
+
+def candidate_label(candidate: int) -> str:
+    return next(k for k, v in CANDIDATES.items() if v == candidate)
+
+
+def formulation_label(formulation: str) -> str:
+    return next(k for k, v in FORMULATIONS.items() if v == formulation)
+
+
+class ControlPanel:
+    """GUI handles of the demo (shared by every connected browser).
+
+    Args:
+        gui: ``server.gui``.
+        actions: the app.
+        scenarios: names offered in the scenario dropdown.
+        values: initial values.
+    """
+
+    def __init__(
+        self, gui: Any, actions: Actions, scenarios: list[str], values: PanelValues
+    ) -> None:
+        self.gui = gui
+        self.actions = actions
+        self._syncing = False
+        self.revert_delay_s = REVERT_DELAY_S
+        self._accepted = {"S_a": values.S_a, "k_msi": values.k_msi}
+        self._build_simulation(scenarios, values)
+        self._build_planner(values)
+        self._build_view()
+        with gui.add_folder("Status"):
+            self.status = gui.add_markdown("starting…")
+            self.message = gui.add_markdown("")
+        # the live plots get a window of their own, docked on the left of the scene
+        self.plot_panel = gui.add_panel()
+        self.plot_folder = self.plot_panel.add_tab("Live plots")
+        self.plot_panel.dock_left()
+        self.plot_panel.set_width(PLOT_PANEL_WIDTH)
+        gui.main_panel.dock_right()
+        gui.main_panel.set_width(CONTROL_PANEL_WIDTH)
+
+    # -- construction -------------------------------------------------------------------------
+
+    def _guard(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        """Callbacks never raise into viser: errors are reported in the panel."""
+
+        @functools.wraps(fn)
+        def wrapped(event: Any) -> None:
+            if self._syncing:
+                return
+            try:
+                fn(event)
+            except Exception as exc:  # report, keep serving
+                self.actions.report(f"{fn.__name__}: {type(exc).__name__}: {exc}", error=True)
+
+        return wrapped
+
+    def _build_simulation(self, scenarios: list[str], values: PanelValues) -> None:
+        gui = self.gui
+        with gui.add_folder("Simulation"):
+            self.scenario = gui.add_dropdown(
+                "Scenario", tuple(scenarios), initial_value=values.scenario
+            )
+            self.run = gui.add_button_group("Run", RUN_BUTTONS)
+            self.speed = gui.add_slider(
+                "Speed ×",
+                min=SPEED_RANGE[0],
+                max=SPEED_RANGE[1],
+                step=0.1,
+                initial_value=1.0,
+                hint="simulated time per wall-clock time (1 = real time)",
+            )
+            self.resume = gui.add_button(
+                "Resume script", hint="dragged agents go back to their scripted motion"
+            )
+
+        @self._guard
+        def on_scenario(_: Any) -> None:
+            self.actions.select_scenario(str(self.scenario.value))
+
+        @self._guard
+        def on_run(event: Any) -> None:
+            {
+                "Play": self.actions.play,
+                "Pause": self.actions.pause,
+                "Step": self.actions.step_once,
+                "Reset": self.actions.reset,
+            }[str(event.target.value)]()
+
+        @self._guard
+        def on_speed(_: Any) -> None:
+            self.actions.set_speed(float(self.speed.value))
+
+        @self._guard
+        def on_resume(_: Any) -> None:
+            self.actions.resume_script()
+
+        self.scenario.on_update(on_scenario)
+        self.run.on_click(on_run)
+        self.speed.on_update(on_speed)
+        self.resume.on_click(on_resume)
+
+    def _build_planner(self, values: PanelValues) -> None:
+        gui = self.gui
+        with gui.add_folder("Planner"):
+            self.candidate = gui.add_dropdown(
+                "SI candidate",
+                tuple(CANDIDATES),
+                initial_value=candidate_label(values.candidate),
+                hint="1: max of k_dsi·DSI + k_msi·MSI (3.14); 2: max of the two terms (3.16)",
+            )
+            self.formulation = gui.add_dropdown(
+                "Formulation",
+                tuple(FORMULATIONS),
+                initial_value=formulation_label(values.formulation),
+                hint="QP (4.37) with every safety row, or QPS with the selected rows (4.6). "
+                "NLP does not run in real time: use `ellipsafe run --formulation nlp`.",
+            )
+            self.S_a = gui.add_number(
+                "S_a",
+                values.S_a,
+                min=S_A_RANGE[0],
+                max=S_A_RANGE[1],
+                step=0.05,
+                hint=f"acceptable safety index, {S_A_RANGE[0]:g} … {S_A_RANGE[1]:g}",
+            )
+            self.k_msi = gui.add_number(
+                "k_msi",
+                values.k_msi,
+                min=K_MSI_RANGE[0],
+                max=K_MSI_RANGE[1],
+                step=1.0,
+                hint=f"weight of the MSI (3.15), {K_MSI_RANGE[0]:g} … {K_MSI_RANGE[1]:g}",
+            )
+
+        @self._guard
+        def on_candidate(_: Any) -> None:
+            self.actions.set_candidate(CANDIDATES[str(self.candidate.value)])
+
+        @self._guard
+        def on_formulation(_: Any) -> None:
+            self.actions.set_formulation(FORMULATIONS[str(self.formulation.value)])
+
+        self.candidate.on_update(on_candidate)
+        self.formulation.on_update(on_formulation)
+        self.S_a.on_update(self._guard(self._number("S_a", S_A_RANGE, self.actions.set_S_a)))
+        self.k_msi.on_update(
+            self._guard(self._number("k_msi", K_MSI_RANGE, self.actions.set_k_msi))
+        )
+        # (sensor noise controls: a "Sensor" folder goes here, after the planner's)
+
+    def _number(
+        self, key: str, bounds: tuple[float, float], apply: Callable[[float], None]
+    ) -> Callable[[Any], None]:
+        handle = getattr(self, key)
+
+        def on_number(_: Any) -> None:
+            value = handle.value
+            lo, hi = bounds
+            ok = isinstance(value, int | float) and lo <= float(value) <= hi
+            if not ok:
+                kept = self._accepted[key]
+                self.actions.report(
+                    f"{key} = {value!r} refused: it must lie within [{lo:g}, {hi:g}]; "
+                    f"keeping {kept:g}.",
+                    error=True,
+                )
+                self._revert_later(handle, value, key)
+                return
+            apply(float(value))
+            self._accepted[key] = float(value)
+
+        on_number.__name__ = f"set_{key}"
+        return on_number
+
+    def _revert_later(self, handle: Any, refused: Any, key: str) -> None:
+        """Show the value in effect again, unless a newer value arrives first.
+
+        Browsers send every keystroke ("0", "0.", "0.5"), so an out-of-range prefix of a valid
+        number must not be overwritten while it is being typed.
+        """
+
+        def revert() -> None:
+            if handle.value == refused:
+                self.set_value(handle, self._accepted[key])
+
+        if self.revert_delay_s <= 0:
+            revert()
+            return
+        timer = threading.Timer(self.revert_delay_s, revert)
+        timer.daemon = True
+        timer.start()
+
+    def _build_view(self) -> None:
+        gui = self.gui
+        with gui.add_folder("View"):
+            self.show_ellipsoids = gui.add_checkbox("Ellipsoid coordinates", True)
+            self.show_contours = gui.add_checkbox("Contours r_e² = 2, 4", True)
+
+        @self._guard
+        def on_ellipsoids(_: Any) -> None:
+            self.actions.set_show_ellipsoids(bool(self.show_ellipsoids.value))
+
+        @self._guard
+        def on_contours(_: Any) -> None:
+            self.actions.set_show_contours(bool(self.show_contours.value))
+
+        self.show_ellipsoids.on_update(on_ellipsoids)
+        self.show_contours.on_update(on_contours)
+
+    # -- programmatic updates -----------------------------------------------------------------
+
+    def set_value(self, handle: Any, value: Any) -> None:
+        """Show a value without firing the control's action."""
+        self._syncing = True
+        try:
+            handle.value = value
+        finally:
+            self._syncing = False
+
+    def show(self, values: PanelValues) -> None:
+        """Show a scenario's values (after loading it)."""
+        self.set_value(self.scenario, values.scenario)
+        self.set_value(self.candidate, candidate_label(values.candidate))
+        self.set_value(self.formulation, formulation_label(values.formulation))
+        self.set_value(self.S_a, values.S_a)
+        self.set_value(self.k_msi, values.k_msi)
+        self._accepted = {"S_a": values.S_a, "k_msi": values.k_msi}

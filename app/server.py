@@ -1,0 +1,589 @@
+"""The browser demo (``ellipsafe serve``): one shared simulation, drawn live with viser.
+
+Threads:
+
+* the **control loop** runs the receding horizon paced to real time: a control step every
+  Δt / speed of wall-clock time, a replan every T_c steps (inside
+  :meth:`~planner.simulation.Simulation.step`). It keeps its clock: a late step is run at once
+  and the schedule is not shifted (only a backlog beyond ``MAX_LAG`` is dropped), and a replan
+  longer than its budget T_c·Δt is counted as an overrun;
+* the **drawing loop** moves the scene about 30 times a second and sends the plots and the status
+  about 10 times a second, each batch inside ``server.atomic()``; nodes are created once per
+  scenario and only their properties change;
+* viser's thread pool runs the GUI and drag callbacks.
+
+Every connected browser sees the same simulation, the same controls and the same scene (a new
+browser receives the current state). ``state_lock`` guards the simulation and its options,
+``view_lock`` the scene nodes (always taken in that order). A toggle takes effect at the next
+replan (:meth:`Simulation.set_options`). An exception in a callback or in the planner is
+reported in the panel and never ends a loop.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+import viser
+
+from app.gui import SPEED_RANGE, ControlPanel, PanelValues
+from app.live_plots import LivePlots
+from app.scene import TRACE_POINTS, Frame, SceneView, task_pose
+from planner.interaction import InteractiveAgents
+from planner.safety import evaluate
+from planner.scenario import Scenario, list_scenarios, load_scenario
+from planner.simulation import RunOptions, Simulation
+
+DEFAULT_SCENARIO = "two_link_hrc"
+SCENE_HZ = 30.0
+PLOT_EVERY = 3  # drawing frames per plot/status update (about 10 Hz)
+MAX_LAG = 0.25  # s: a backlog longer than this is dropped instead of caught up
+KEEP_STEPS = 2000  # log entries kept in memory (the demo runs indefinitely)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Loaded:
+    """A scenario ready to run: the wrapped scenario, its interactive agents, its simulation."""
+
+    scenario: Scenario
+    agents: InteractiveAgents
+    sim: Simulation
+
+
+def load(name: str, options: RunOptions | None = None) -> _Loaded:
+    """Load a scenario and wrap its agents so they can be dragged."""
+    base = load_scenario(name)
+    agents = InteractiveAgents(base.agents, base.dt)
+    scenario = dataclasses.replace(base, agents=agents)
+    sim = Simulation(scenario, options or RunOptions(stop_at_goal=False))
+    return _Loaded(scenario, agents, sim)
+
+
+def agent_si(sim: Simulation, q: np.ndarray, qd: np.ndarray, snap: Any) -> np.ndarray:
+    """SI term of every agent (its worst link pair) on ground truth, (N_o,)."""
+    robot = sim.robot
+    state = robot.link_state(q, qd)
+    terms = evaluate(robot, state, snap.centers, snap.matrices, snap.velocities, sim.config.safety)
+    p = sim.config.safety
+    dsi, msi = p.k_dsi * np.asarray(terms.dsi), p.k_msi * np.asarray(terms.msi)  # (N_e, N_o)
+    pair = dsi + msi if p.candidate == 1 else np.maximum(dsi, msi)  # (3.14) / (3.16)
+    return pair.max(axis=0)
+
+
+class DemoApp:
+    """The browser demo: a viser server, the shared simulation and the threads that run it.
+
+    Args:
+        scenario: scenario to start with.
+        host, port: where to serve (port 0: any free port).
+        paced: start the control and drawing threads (tests leave them off and call
+            :meth:`tick`, :meth:`advance` and :meth:`draw` themselves).
+        verbose: let viser print its banner.
+    """
+
+    def __init__(
+        self,
+        scenario: str = DEFAULT_SCENARIO,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        paced: bool = True,
+        verbose: bool = False,
+    ) -> None:
+        self.state_lock = threading.RLock()
+        self.view_lock = threading.RLock()
+        self.paced = paced
+        self.playing = False
+        self.speed = 1.0
+        self.messages: deque[str] = deque(maxlen=50)
+        self.errors = 0
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._drag_lock = threading.Lock()
+        self._drag_events: list[tuple[str, str, np.ndarray, np.ndarray]] = []
+        self.loaded = load(scenario)
+        self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
+        self.server.scene.set_up_direction("+z")
+        self._reset_counters()
+        self.panel = ControlPanel(self.server.gui, self, list_scenarios(), self._panel_values())
+        with self.view_lock:
+            self._build_view()
+        self.draw()
+        self.update_status()
+        if paced:
+            self.start()
+
+    # -- properties ---------------------------------------------------------------------------
+
+    @property
+    def sim(self) -> Simulation:
+        return self.loaded.sim
+
+    @property
+    def agents(self) -> InteractiveAgents:
+        return self.loaded.agents
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.loaded.scenario
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.server.get_host()}:{self.server.get_port()}"
+
+    def _panel_values(self) -> PanelValues:
+        cfg = self.sim.config
+        return PanelValues(
+            scenario=self.scenario.name,
+            candidate=cfg.safety.candidate,
+            formulation=cfg.formulation,
+            S_a=float(cfg.safety.S_a),
+            k_msi=float(cfg.safety.k_msi),
+        )
+
+    def _reset_counters(self) -> None:
+        self.overruns = 0
+        self.replans_seen = 0
+        self.fallbacks = 0
+        self.last_fallback: str | None = None
+        self.trace: deque[np.ndarray] = deque(maxlen=TRACE_POINTS)
+        self._rtf_samples: deque[tuple[float, float]] = deque(maxlen=200)
+        self._plan_key: int | None = None
+        self._plan_ee: np.ndarray | None = None
+
+    def _build_view(self) -> None:
+        self.scene = SceneView(self.server, self.scenario, self.agents, self.on_drag)
+        self.scene.set_ellipsoids_visible(bool(self.panel.show_ellipsoids.value))
+        self.scene.set_contours_visible(bool(self.panel.show_contours.value))
+        sc = self.scenario
+        with self.panel.plot_folder:
+            self.plots = LivePlots(
+                self.server.gui,
+                dt=sc.dt,
+                Tc=sc.Tc,
+                n_joints=sc.robot.n,
+                S_a=self.sim.config.safety.S_a,
+            )
+        pos, look, up = self.scene.camera_pose()
+        cam = self.server.initial_camera
+        cam.position, cam.look_at, cam.up = pos, look, up
+        for client in self.server.get_clients().values():
+            client.camera.up_direction = up
+            client.camera.position = pos
+            client.camera.look_at = look
+
+    # -- threads ------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the control and drawing loops."""
+        if self._threads:
+            return
+        self._stop.clear()
+        for target, name in ((self._control_loop, "control"), (self._draw_loop, "draw")):
+            th = threading.Thread(target=target, name=f"ellipsafe-{name}", daemon=True)
+            th.start()
+            self._threads.append(th)
+
+    def stop(self) -> None:
+        """Stop both loops and the server."""
+        self._stop.set()
+        self._wake.set()
+        for th in self._threads:
+            th.join(timeout=5.0)
+        self._threads.clear()
+        self.server.stop()
+
+    def _control_loop(self) -> None:
+        next_t = time.perf_counter()
+        while not self._stop.is_set():
+            if not self.playing:
+                self._wake.wait(0.05)
+                self._wake.clear()
+                next_t = time.perf_counter()
+                continue
+            try:
+                self.tick()
+            except Exception as exc:  # never let the loop die
+                self.report(f"control loop: {type(exc).__name__}: {exc}", error=True)
+            next_t += self.scenario.dt / self.speed
+            lag = time.perf_counter() - next_t
+            if lag < 0:
+                self._stop.wait(-lag)
+            elif lag > MAX_LAG:
+                next_t = time.perf_counter()
+
+    def _draw_loop(self) -> None:
+        frame = 0
+        period = 1.0 / SCENE_HZ
+        next_t = time.perf_counter()
+        while not self._stop.is_set():
+            try:
+                self.draw()
+                if frame % PLOT_EVERY == 0:
+                    self.draw_plots()
+                    self.update_status()
+            except Exception as exc:  # a drawing error must not end the demo
+                self.report(f"drawing: {type(exc).__name__}: {exc}", error=True)
+            frame += 1
+            next_t += period
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.perf_counter()
+
+    # -- the control step ---------------------------------------------------------------------
+
+    def tick(self) -> None:
+        """One control step Δt of the shared simulation (replanning every T_c steps)."""
+        self._apply_drags()
+        with self.state_lock:
+            sim = self.sim
+            n_replans = len(sim.log.replans)
+            try:
+                rec = sim.step()
+            except Exception as exc:  # the planner failed outside its own guard
+                self.errors += 1
+                self.report(f"planner: {type(exc).__name__}: {exc}", error=True)
+                return
+            self.trace.append(np.asarray(rec.ee, dtype=float))
+            self.plots.append_step(rec.t, rec.si, rec.dsi_term, rec.msi_term, rec.qdd)
+            self._rtf_samples.append((time.perf_counter(), sim.t))
+            if len(sim.log.replans) > n_replans:
+                self._on_replan(sim.log.replans[-1], rec.t)
+            if len(sim.log.steps) > KEEP_STEPS:
+                del sim.log.steps[: len(sim.log.steps) - KEEP_STEPS]
+            if len(sim.log.replans) > KEEP_STEPS:
+                del sim.log.replans[: len(sim.log.replans) - KEEP_STEPS]
+
+    def _on_replan(self, entry: dict[str, Any], t: float) -> None:
+        self.replans_seen += 1
+        if entry["time_s"] > self.scenario.Tc * self.scenario.dt:
+            self.overruns += 1
+        if entry["fallback"] is not None:
+            self.fallbacks += 1
+        self.last_fallback = entry["fallback"]
+        status = str(entry["status"])
+        if status.startswith("error"):
+            self.errors += 1
+            self.report(f"planner at t = {t:.2f} s: {status}", error=True)
+        self.plots.append_replan(t, entry["time_s"])
+
+    def advance(self, steps: int) -> None:
+        """Run ``steps`` control steps now, unpaced (tests, the Step button)."""
+        for _ in range(steps):
+            self.tick()
+
+    # -- actions (GUI callbacks; thread-safe) -------------------------------------------------
+
+    def report(self, message: str, *, error: bool = False) -> None:
+        """Show a message in the panel (and keep it in :attr:`messages`)."""
+        text = ("**Error:** " if error else "") + message
+        self.messages.append(text)
+        with contextlib.suppress(AttributeError):  # before the panel exists
+            self.panel.message.content = text
+
+    def play(self) -> None:
+        self._rtf_samples.clear()  # measure the real-time factor from now on
+        self.playing = True
+        self._wake.set()
+
+    def pause(self) -> None:
+        self.playing = False
+
+    def step_once(self) -> None:
+        """Pause and advance one control step."""
+        self.playing = False
+        self.tick()
+        self.draw()
+
+    def reset(self) -> None:
+        """Back to the scenario's start; every drag undone, plots cleared."""
+        with self.state_lock:
+            self.agents.reset()
+            self.sim.reset()
+            self._reset_counters()
+            self.plots.clear()
+        self.report("reset")
+        self.draw()
+
+    def set_speed(self, speed: float) -> None:
+        lo, hi = SPEED_RANGE
+        if not lo <= speed <= hi:
+            raise ValueError(f"speed must lie within [{lo:g}, {hi:g}], got {speed:g}")
+        self.speed = float(speed)
+
+    def resume_script(self) -> None:
+        with self.state_lock:
+            held = sorted(self.agents.held)
+            self.agents.resume()
+        self.report(f"scripted motion resumed ({', '.join(held) or 'nothing was held'})")
+
+    def _set_options(self, **changes: Any) -> None:
+        with self.state_lock:
+            options = dataclasses.replace(self.sim.options, **changes)
+            self.sim.set_options(options)
+            self.plots.set_S_a(self.sim.config.safety.S_a)
+        what = ", ".join(f"{k} = {v}" for k, v in changes.items())
+        self.report(f"{what}: takes effect at the next replan")
+
+    def set_candidate(self, candidate: int) -> None:
+        if candidate not in (1, 2):
+            raise ValueError(f"SI candidate must be 1 or 2, got {candidate}")
+        self._set_options(candidate=candidate)
+
+    def set_formulation(self, formulation: str) -> None:
+        if formulation not in ("qp", "qps"):
+            raise ValueError(f"formulation must be qp or qps in the browser, got {formulation}")
+        self._set_options(formulation=formulation)
+
+    def set_S_a(self, value: float) -> None:
+        self._set_options(S_a=float(value))
+
+    def set_k_msi(self, value: float) -> None:
+        self._set_options(k_msi=float(value))
+
+    def set_show_ellipsoids(self, visible: bool) -> None:
+        with self.view_lock:
+            self.scene.set_ellipsoids_visible(visible)
+
+    def set_show_contours(self, visible: bool) -> None:
+        with self.view_lock:
+            self.scene.set_contours_visible(visible)
+
+    def select_scenario(self, name: str) -> None:
+        """Load another scenario (the planner options return to the scenario's)."""
+        if name == self.scenario.name:
+            return
+        try:
+            loaded = load(name)
+        except Exception:
+            self.panel.set_value(self.panel.scenario, self.scenario.name)
+            raise
+        with self.state_lock:
+            self.loaded = loaded
+            self._reset_counters()
+            with self.view_lock, self.server.atomic():
+                self.scene.remove()
+                self.plots.remove()
+                self._build_view()
+            self.panel.show(self._panel_values())
+        self.report(f"scenario {name} loaded")
+        self.draw()
+
+    def on_drag(self, group: str, phase: str, position: np.ndarray, wxyz: np.ndarray) -> None:
+        """A handle moved in some browser: grab / move / release the group.
+
+        Args:
+            group: the group's name (``agents.groups``).
+            phase: ``"start"``, ``"update"`` or ``"end"``.
+            position: the handle's position, (3,).
+            wxyz: its orientation quaternion, (4,).
+        """
+        event = (group, phase, np.array(position, dtype=float), np.array(wxyz, dtype=float))
+        with self._drag_lock:  # never waits for a replan: applied before the next step or frame
+            last = self._drag_events[-1] if self._drag_events else None
+            if phase == "update" and last is not None and last[:2] == (group, "update"):
+                self._drag_events[-1] = event  # only the newest pose of a move matters
+            else:
+                self._drag_events.append(event)
+        if not self.paced:
+            self._apply_drags()
+
+    def _apply_drags(self) -> None:
+        """Hand the queued drag events to the agents (under the state lock)."""
+        with self._drag_lock:
+            events, self._drag_events = self._drag_events, []
+        if not events:
+            return
+        with self.state_lock:
+            m = self.agents.task_dim
+            for group, phase, position, wxyz in events:
+                try:
+                    pos, rot = task_pose(position, wxyz, m)
+                    if phase == "start":
+                        self.agents.grab(group, pos, rot)
+                    else:
+                        self.agents.drag(group, pos, rot)
+                        if phase == "end":
+                            self.agents.release(group)
+                except Exception as exc:
+                    self.report(f"drag of {group}: {type(exc).__name__}: {exc}", error=True)
+
+    # -- drawing ------------------------------------------------------------------------------
+
+    def _frame(self) -> tuple[Frame, Any, Simulation]:
+        """Copy what to draw from the simulation (under the state lock)."""
+        sim, agents = self.sim, self.agents
+        n = sim.robot.n
+        if sim.log.steps:
+            rec = sim.log.steps[-1]
+            q, qd, velocities = rec.q, rec.qd, rec.velocities
+        else:
+            q, qd = sim.z[:n].copy(), sim.z[n:].copy()
+            velocities = np.array(agents.snapshot(sim.step_index).velocities)
+        centers, matrices = agents.current_geometry()  # held groups where their handles are
+        snap = _Snap(centers, matrices, velocities)
+        plan_ee = None
+        if sim.plan is not None:
+            if self._plan_key != id(sim.plan):
+                self._plan_key = id(sim.plan)
+                self._plan_ee = np.asarray(sim.robot.end_effector(sim.plan.z[:, :n]).pos)
+            assert self._plan_ee is not None
+            ee_now = sim.robot.end_effector(q).pos
+            rest = self._plan_ee[max(sim.plan_offset - 1, 0) :]
+            plan_ee = np.concatenate([ee_now[None], rest])
+        master_q = agents.master_joints() if agents.kind == "robot" else None
+        dragging = self.scene.dragging
+        anchors = {
+            k: (p.position, p.rotation) for k, p in agents.anchors().items() if k not in dragging
+        }
+        trace = np.array(self.trace) if self.trace else np.zeros((0, sim.robot.task_dim))
+        frame = Frame(
+            q=np.array(q),
+            link_centers=np.zeros(0),
+            link_rotations=np.zeros(0),
+            agent_centers=snap.centers,
+            agent_matrices=snap.matrices,
+            agent_level=np.zeros(agents.n_agents),
+            plan_ee=plan_ee,
+            trace=trace,
+            master_q=master_q,
+            anchors=anchors,
+        )
+        return frame, (q, qd, snap), sim
+
+    def draw(self) -> None:
+        """Move the scene to the simulation's current state."""
+        self._apply_drags()
+        with self.state_lock:
+            frame, (q, qd, snap), sim = self._frame()
+        robot = sim.robot
+        state = robot.link_state(np.asarray(q), np.asarray(qd))
+        frame.link_centers = np.asarray(state.center)
+        frame.link_rotations = np.asarray(state.rotation)
+        try:
+            si = agent_si(sim, np.asarray(q), np.asarray(qd), snap)
+            frame.agent_level = si / sim.config.safety.S_a
+        except Exception as exc:  # keep drawing without colours
+            self.report(f"agent SI: {type(exc).__name__}: {exc}", error=True)
+        with self.view_lock:
+            if sim is not self.sim:
+                return  # the scenario changed meanwhile
+            with self.server.atomic():
+                self.scene.update(frame)
+
+    def draw_plots(self) -> None:
+        with self.view_lock, self.server.atomic():
+            self.plots.push()
+
+    def status(self) -> dict[str, Any]:
+        """The numbers of the status panel."""
+        with self.state_lock:
+            sim = self.sim
+            n = sim.robot.n
+            rec = sim.log.steps[-1] if sim.log.steps else None
+            ee = sim.robot.end_effector(sim.z[:n]).pos
+            plan = sim.plan
+            rtf = None
+            if self.playing and len(self._rtf_samples) > 10:
+                (w0, s0), (w1, s1) = self._rtf_samples[0], self._rtf_samples[-1]
+                rtf = (s1 - s0) / (w1 - w0) if w1 > w0 else None
+            return {
+                "scenario": self.scenario.name,
+                "t": sim.t,
+                "playing": self.playing,
+                "distance_to_goal": float(np.linalg.norm(ee - self.scenario.goal_pos)),
+                "at_goal": sim.at_goal(sim.z),
+                "si": None if rec is None else rec.si,
+                "S_a": sim.config.safety.S_a,
+                "candidate": sim.config.safety.candidate,
+                "formulation": sim.config.formulation,
+                "n_safety_constraints": None if plan is None else plan.n_safety_constraints,
+                "solver_status": None if plan is None else plan.status,
+                "fallback": None if plan is None else plan.fallback,
+                "fallbacks": self.fallbacks,
+                "rtf": rtf,
+                "speed": self.speed,
+                "overruns": self.overruns,
+                "replans": self.replans_seen,
+                "budget_ms": 1e3 * self.scenario.Tc * self.scenario.dt,
+                "held": sorted(self.agents.held),
+                "dragging": sorted(self.agents.dragging),
+                "reachable": self.agents.target_reachable,
+                "errors": self.errors,
+            }
+
+    def update_status(self) -> None:
+        s = self.status()
+        self.panel.status.content = status_markdown(s)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Snap:
+    centers: np.ndarray
+    matrices: np.ndarray
+    velocities: np.ndarray
+
+
+def _fmt(x: float | None, spec: str = ".3f") -> str:
+    return "–" if x is None or not np.isfinite(x) else format(x, spec)
+
+
+def status_markdown(s: dict[str, Any]) -> str:
+    """The status panel as markdown."""
+    state = "playing" if s["playing"] else "paused"
+    lines = [
+        f"**{s['scenario']}** · t = {s['t']:.2f} s · {state} · "
+        f"{s['formulation'].upper()}, candidate {s['candidate']}",
+        "",
+        "| | |",
+        "|---|---|",
+        f"| distance to goal | {_fmt(s['distance_to_goal'])} m"
+        + (" (at the goal, at rest)" if s["at_goal"] else "")
+        + " |",
+        f"| SI now | {_fmt(s['si'])} (S_a = {s['S_a']:g}) |",
+        f"| safety constraints in the QP | {s['n_safety_constraints'] or 0} |",
+        f"| solver status | {s['solver_status'] or '–'} |",
+        f"| fallbacks | {s['fallbacks']} |",
+        f"| real-time factor | {_fmt(s['rtf'], '.2f')} (speed × {s['speed']:g}) |",
+        f"| replan overruns | {s['overruns']} of {s['replans']} (budget {s['budget_ms']:.0f} ms) |",
+    ]
+    if s["fallback"] == "brake":
+        lines += [
+            "",
+            "**Braking**: an agent is too close for any safe plan (fallback *brake*); the "
+            "robot resumes when it leaves.",
+        ]
+    elif s["fallback"] == "kept_previous":
+        lines += ["", "No new safe plan: following the previous one (fallback *kept_previous*)."]
+    if s["held"]:
+        what = ", ".join(s["held"])
+        doing = "dragging" if s["dragging"] else "held"
+        lines += [
+            "",
+            f"**{doing.capitalize()}**: {what} (script suspended until *Resume script* or reset)",
+        ]
+    if not s["reachable"]:
+        lines += ["", "the master's end-effector target is out of its reach"]
+    if s["errors"]:
+        lines += ["", f"errors so far: {s['errors']} (see the message below)"]
+    return "\n".join(lines)
+
+
+def serve(scenario: str = DEFAULT_SCENARIO, *, host: str = "127.0.0.1", port: int = 8080) -> None:
+    """Run the demo until interrupted (``ellipsafe serve``)."""
+    app = DemoApp(scenario, host=host, port=port, paced=True)
+    print(f"ellipsafe demo ({scenario}) at {app.url}  (Ctrl+C to stop)", flush=True)
+    app.play()
+    try:
+        while True:
+            time.sleep(1.0)
+    finally:
+        app.stop()

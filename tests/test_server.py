@@ -1,0 +1,316 @@
+"""The browser demo's server without a browser: GUI handles and the drag handler drive the shared
+simulation, which is stepped directly (the paced loop is off unless a test starts it)."""
+
+from __future__ import annotations
+
+import time
+import urllib.request
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from app.gui import CANDIDATES, FORMULATIONS
+from app.scene import lift
+from app.server import DemoApp, status_markdown
+from planner.safety import evaluate
+
+QUAT_ID = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def app() -> Iterator[DemoApp]:
+    demo = DemoApp("two_link_hrc", host="127.0.0.1", port=0, paced=False)
+    yield demo
+    demo.stop()
+
+
+@pytest.fixture()
+def fresh(app: DemoApp) -> DemoApp:
+    """The shared app at its start with the scenario's options."""
+    app.pause()
+    if app.scenario.name != "two_link_hrc":
+        app.panel.scenario.value = "two_link_hrc"
+    app.panel.candidate.value = "1 (3.14)"
+    app.panel.formulation.value = "QPS"
+    app.panel.S_a.value = 1.0
+    app.panel.k_msi.value = 25.0
+    app.reset()
+    return app
+
+
+def _true_si(app: DemoApp, rec) -> float:
+    """SI of a logged step recomputed from ground truth (not the logged value)."""
+    sim = app.sim
+    state = sim.robot.link_state(rec.q, rec.qd)
+    terms = evaluate(sim.robot, state, rec.centers, rec.matrices, rec.velocities, sim.config.safety)
+    return float(terms.si)
+
+
+def _drag(app: DemoApp, group: str, path: np.ndarray, steps_per_point: int = 1) -> None:
+    """Grab a group's handle, move it along ``path`` (task space) while the simulation runs."""
+    start = app.agents.anchors()[group].position
+    app.on_drag(group, "start", lift(start), QUAT_ID)
+    for p in path:
+        app.on_drag(group, "update", lift(p), QUAT_ID)
+        app.advance(steps_per_point)
+    app.on_drag(group, "end", lift(path[-1]), QUAT_ID)
+
+
+def test_server_listens_on_localhost_with_a_free_port(app: DemoApp) -> None:
+    assert app.server.get_host() == "127.0.0.1"
+    assert app.server.get_port() > 0
+    with urllib.request.urlopen(app.url, timeout=10) as resp:
+        assert resp.status == 200
+        assert b"<html" in resp.read(2000).lower()
+
+
+def test_scene_holds_robot_ellipsoids_agents_and_handles(app: DemoApp) -> None:
+    scene = app.scene
+    assert len(scene.link_frames) == app.sim.robot.n_ell
+    assert len(scene.agent_frames) == app.agents.n_agents
+    assert set(scene.handles) == set(app.agents.groups)
+    assert len(scene.contours) == 2 * app.sim.robot.n_ell
+
+
+def _park_hands(app: DemoApp) -> None:
+    """Both hands held out of the robot's way (its straight run from S to E is then free)."""
+    for group, where in (("right_hand", (0.75, 0.5)), ("left_hand", (0.75, -0.5))):
+        _drag(app, group, np.array([where]), steps_per_point=0)
+
+
+def test_hand_dragged_into_the_path_makes_the_plan_detour_and_stays_safe(fresh: DemoApp) -> None:
+    app = fresh
+    reference = DemoApp("two_link_hrc", port=0, paced=False)  # the same run, no hand in the way
+    try:
+        _park_hands(app)
+        _park_hands(reference)
+        # paused at S, the left hand is dragged onto the robot's path (its run to E bulges out to
+        # x ≈ 0.53 around y = 0): the ellipse then spans x = 0.47 … 0.77 at y = 0
+        hand = np.array([0.62, 0.0])
+        parked = app.agents.anchors()["left_hand"].position
+        _drag(app, "left_hand", parked + np.linspace(0, 1, 10)[:, None] * (hand - parked), 0)
+        assert app.agents.held == {"left_hand", "right_hand"}
+        Tc, n = app.scenario.Tc, app.sim.robot.n
+        app.advance(Tc)
+        reference.advance(Tc)
+        np.testing.assert_allclose(app.sim.log.steps[-1].centers[7], hand)  # the world follows
+
+        def clearance(sim) -> float:  # closest end-effector point to the hand: run and plan
+            ee_plan = sim.robot.end_effector(sim.plan.z[:, :n]).pos
+            ee_run = np.array([rec.ee for rec in sim.log.steps])
+            return float(np.min(np.linalg.norm(np.concatenate([ee_run, ee_plan]) - hand, axis=1)))
+
+        app.advance(40 - Tc)
+        reference.advance(40 - Tc)
+        assert clearance(app.sim) > clearance(reference.sim) + 0.05  # it goes around the hand
+        worst = max(_true_si(app, rec) for rec in app.sim.log.steps)
+        assert worst <= app.sim.config.safety.S_a + 1e-3
+    finally:
+        reference.stop()
+
+
+def test_a_drag_is_measured_like_a_camera_would(fresh: DemoApp) -> None:
+    app = fresh
+    app.advance(3)
+    v = np.array([0.0, 0.3])  # m/s, the body dragged sideways
+    start = app.agents.anchors()["body"].position
+    dt = app.scenario.dt
+    _drag(app, "body", start + dt * np.arange(1, 31)[:, None] * v)
+    rec = app.sim.log.steps[-1]
+    body = app.agents.groups["body"]
+    np.testing.assert_allclose(rec.velocities[body], np.tile(v, (len(body), 1)), atol=1e-9)
+    # the estimator got the dragged positions every T_c steps: it predicts the same velocity
+    np.testing.assert_allclose(
+        app.sim.prediction.velocities[0, body], np.tile(v, (len(body), 1)), atol=1e-9
+    )
+
+
+def test_switching_candidate_or_formulation_changes_the_planner_at_the_next_replan(
+    fresh: DemoApp,
+) -> None:
+    app = fresh
+    Tc = app.scenario.Tc
+    app.advance(2 * Tc)
+    old_decision = app.sim.decision
+    app.panel.candidate.value = "2 (3.16)"
+    assert app.sim.options.candidate == CANDIDATES["2 (3.16)"]
+    assert app.sim.config.safety.candidate == 2
+    new_decision = app.sim.decision
+    assert new_decision is not old_decision and new_decision.prev is None  # not used yet
+    app.advance(Tc)
+    assert new_decision.prev is not None  # the next replan was made by the new planner
+    assert new_decision.config.safety.candidate == 2
+
+    qps_rows = app.sim.log.replans[-1]["n_safety_constraints"]
+    app.panel.formulation.value = "QP"
+    assert app.sim.config.formulation == FORMULATIONS["QP"]
+    app.advance(Tc)
+    qp_rows = app.sim.log.replans[-1]["n_safety_constraints"]
+    all_rows = app.sim.config.N * 2 * app.sim.robot.n_ell * app.agents.n_agents
+    assert qp_rows == all_rows > qps_rows  # QP: every row of (4.37); QPS: the selected ones
+
+
+def test_bad_gui_values_are_refused_with_a_message(fresh: DemoApp) -> None:
+    app = fresh
+    app.panel.S_a.value = 50.0
+    assert app.sim.config.safety.S_a == 1.0
+    assert "refused" in app.messages[-1] and "S_a" in app.messages[-1]
+    deadline = time.monotonic() + 5
+    while app.panel.S_a.value != 1.0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert app.panel.S_a.value == 1.0  # then the field shows the value in effect again
+    app.panel.k_msi.value = -3.0
+    assert app.sim.config.safety.k_msi == 25.0
+    assert "refused" in app.panel.message.content
+    app.panel.S_a.value = 0.8  # inside the range: accepted, at the next replan
+    assert app.sim.config.safety.S_a == 0.8
+    app.advance(app.scenario.Tc)
+    assert app.sim.decision.config.safety.S_a == 0.8
+    app.advance(1)  # still alive
+
+
+def test_an_exception_in_the_planner_is_reported_and_the_run_goes_on(fresh: DemoApp) -> None:
+    app = fresh
+    _park_hands(app)
+    app.advance(6)
+    decision = app.sim.decision
+
+    def broken(*_args, **_kwargs):
+        raise RuntimeError("injected failure")
+
+    original = decision.replan
+    decision.replan = broken  # type: ignore[method-assign]
+    try:
+        step = app.sim.step_index
+        app.advance(2 * app.scenario.Tc)
+        assert app.sim.step_index == step + 2 * app.scenario.Tc  # the loop kept stepping
+        assert app.sim.plan.fallback == "brake"
+        assert any("injected failure" in m for m in app.messages)
+        app.update_status()
+        assert "Braking" in app.panel.status.content
+    finally:
+        decision.replan = original  # type: ignore[method-assign]
+    app.advance(30)
+    assert app.sim.plan.fallback != "brake"  # recovered
+    assert max(np.abs(r.qd).max() for r in app.sim.log.steps[-20:]) > 0.05  # moving again
+
+    # an exception outside the planner's own guard (here: the world) in the paced loop
+    agents = app.agents
+    real = agents.snapshot
+    calls = {"n": 0}
+
+    def flaky(step: int):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise ValueError("sensor glitch")
+        return real(step)
+
+    agents.snapshot = flaky  # type: ignore[method-assign]
+    try:
+        app.start()
+        app.play()
+        step = app.sim.step_index
+        deadline = time.monotonic() + 10
+        while app.sim.step_index < step + 20 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert app.sim.step_index >= step + 20  # the control loop survived
+        assert any("sensor glitch" in m for m in app.messages)
+    finally:
+        app.pause()
+        del agents.snapshot
+        app._stop.set()
+        app._wake.set()
+        for th in app._threads:
+            th.join(timeout=5)
+        app._threads.clear()
+        app._stop.clear()
+
+
+def test_an_agent_dragged_into_the_robot_brakes_it_and_the_run_recovers(fresh: DemoApp) -> None:
+    app = fresh
+    _park_hands(app)
+    app.advance(20)
+    n = app.sim.robot.n
+    centers = app.sim.robot.link_state(app.sim.z[:n], app.sim.z[n:]).center
+    home = app.agents.anchors()["left_hand"].position
+    _drag(app, "left_hand", np.array([centers[1]]))  # a jump onto the second link
+    app.advance(2 * app.scenario.Tc)
+    assert app.sim.plan.fallback == "brake"
+    app.update_status()
+    assert "Braking" in app.panel.status.content
+    _drag(app, "left_hand", np.array([home]))  # taken away again
+    app.advance(30)
+    assert app.sim.plan.fallback != "brake"
+    assert max(np.abs(r.qd).max() for r in app.sim.log.steps[-20:]) > 0.05  # moving again
+    app.update_status()
+    assert "Braking" not in app.panel.status.content
+    app.panel.resume.value = True  # "Resume script"
+    assert app.agents.held == set()
+
+
+def test_status_markdown_names_every_quantity(fresh: DemoApp) -> None:
+    app = fresh
+    app.advance(5)
+    text = status_markdown(app.status())
+    for what in (
+        "distance to goal",
+        "SI now",
+        "safety constraints in the QP",
+        "solver status",
+        "fallbacks",
+        "real-time factor",
+        "replan overruns",
+    ):
+        assert what in text
+
+
+def test_run_buttons_and_view_toggles(fresh: DemoApp) -> None:
+    app = fresh
+    app.panel.run.value = "Step"
+    assert app.sim.step_index == 1 and not app.playing
+    app.panel.run.value = "Play"
+    assert app.playing
+    app.panel.run.value = "Pause"
+    assert not app.playing
+    app.panel.run.value = "Reset"
+    assert app.sim.step_index == 0
+    app.panel.speed.value = 0.5
+    assert app.speed == 0.5
+    app.panel.show_ellipsoids.value = False
+    assert not any(f.visible for f in app.scene.link_frames)
+    app.panel.show_ellipsoids.value = True
+    app.panel.show_contours.value = False
+    assert not any(c.visible for c in app.scene.contours)
+    app.panel.show_contours.value = True
+
+
+@pytest.mark.parametrize("name", ["two_link_rrc", "itri_hrc", "itri_rrc"])
+def test_every_scenario_loads_draws_and_drags(app: DemoApp, name: str) -> None:
+    app.pause()
+    app.panel.scenario.value = name
+    assert app.scenario.name == name
+    assert app.panel.S_a.value == app.scenario.params["S_a"]
+    app.advance(3)
+    app.draw()
+    group = next(iter(app.agents.groups))
+    anchor = app.agents.anchors()[group].position
+    m = app.agents.task_dim
+    _drag(app, group, np.array([anchor + 0.02 * np.eye(m)[0]]))
+    assert group in app.agents.held
+    app.advance(3)
+    app.draw()
+    if app.agents.kind == "robot":
+        assert app.scene.master_urdf is not None
+
+
+def test_serve_command_line() -> None:
+    from app.cli import build_parser, main
+
+    args = build_parser().parse_args(["serve"])
+    assert (args.scenario, args.host, args.port) == ("two_link_hrc", "127.0.0.1", 8080)
+    args = build_parser().parse_args(["serve", "--scenario", "itri_rrc", "--port", "0"])
+    assert (args.scenario, args.port) == ("itri_rrc", 0)
+    assert main(["serve", "--scenario", "no_such_scenario"]) == 2
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["serve", "--port", "70000"])
