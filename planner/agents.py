@@ -43,24 +43,44 @@ class AgentPrediction:
         return self.matrices if self.chance_matrices is None else self.chance_matrices
 
 
-class TaskSpaceEstimator:
-    """Constant-velocity prediction of agent centres in task space, (4.1)–(4.3)."""
+def velocity_estimate(history: list[np.ndarray], h: float, order: int) -> np.ndarray:
+    """Velocity now from measurements h seconds apart (oldest first).
 
-    def __init__(self, dt: float, Tc: int) -> None:
-        self.dt, self.Tc = dt, Tc
-        self._prev: np.ndarray | None = None
+    order 1 is (4.1)/(4.4): (x_(k) − x_(k−T_c)) / h, the mean velocity over the last interval,
+    which lags an accelerating agent by h/2. order 2 is the second-order backward difference
+    (3 x_(k) − 4 x_(k−T_c) + x_(k−2T_c)) / (2h), exact for constant acceleration; it falls back
+    to order 1 until three measurements exist.
+    """
+    if len(history) < 2:
+        return np.zeros_like(history[-1])
+    if order == 1 or len(history) < 3:
+        return (history[-1] - history[-2]) / h
+    return (3.0 * history[-1] - 4.0 * history[-2] + history[-3]) / (2.0 * h)
+
+
+class TaskSpaceEstimator:
+    """Constant-velocity prediction of agent centres in task space, (4.1)–(4.3).
+
+    Args:
+        dt, Tc: control period and measurement interval in steps.
+        order: 1 for the dissertation's velocity (4.1), 2 for the lag-free second-order
+            difference (:func:`velocity_estimate`); the prediction (4.2) is the same.
+    """
+
+    def __init__(self, dt: float, Tc: int, order: int = 1) -> None:
+        self.dt, self.Tc, self.order = dt, Tc, order
+        self._history: list[np.ndarray] = []
 
     def reset(self) -> None:
-        self._prev = None
+        self._history = []
 
     def predict(self, centers: np.ndarray, matrices: np.ndarray, N: int) -> AgentPrediction:
         """Take the measurement of this replan and predict l = 1..N steps ahead."""
         centers = np.asarray(centers, dtype=float)
-        if self._prev is None or self._prev.shape != centers.shape:
-            v = np.zeros_like(centers)
-        else:
-            v = (centers - self._prev) / (self.Tc * self.dt)  # (4.1)
-        self._prev = centers.copy()
+        if self._history and self._history[-1].shape != centers.shape:
+            self._history = []
+        self._history = [*self._history[-2:], centers.copy()]
+        v = velocity_estimate(self._history, self.Tc * self.dt, self.order)  # (4.1)
         l = np.arange(1, N + 1, dtype=float)[:, None, None]
         return AgentPrediction(
             centers=centers[None] + l * self.dt * v[None],  # (4.2)
@@ -74,6 +94,7 @@ class JointSpaceEstimator:
 
     Args:
         dt, Tc: control period and measurement interval in steps.
+        order: 1 for (4.4), 2 for the second-order difference (:func:`velocity_estimate`).
         ellipsoids: maps master joint positions (..., n) and velocities (..., n) to its ellipsoid
             centres (..., N_o, m), matrices (..., N_o, m, m) and centre velocities (..., N_o, m).
     """
@@ -83,17 +104,18 @@ class JointSpaceEstimator:
         dt: float,
         Tc: int,
         ellipsoids: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]],
+        order: int = 1,
     ) -> None:
-        self.dt, self.Tc, self.ellipsoids = dt, Tc, ellipsoids
-        self._prev: np.ndarray | None = None
+        self.dt, self.Tc, self.ellipsoids, self.order = dt, Tc, ellipsoids, order
+        self._history: list[np.ndarray] = []
 
     def reset(self) -> None:
-        self._prev = None
+        self._history = []
 
     def predict(self, q_m: np.ndarray, N: int) -> AgentPrediction:
         q_m = np.asarray(q_m, dtype=float)
-        qd = np.zeros_like(q_m) if self._prev is None else (q_m - self._prev) / (self.Tc * self.dt)
-        self._prev = q_m.copy()
+        self._history = [*self._history[-2:], q_m.copy()]
+        qd = velocity_estimate(self._history, self.Tc * self.dt, self.order)  # (4.4)
         l = np.arange(1, N + 1, dtype=float)[:, None]
         qs = q_m[None] + l * self.dt * qd[None]  # (4.5)
         centers, matrices, vel = self.ellipsoids(qs, np.broadcast_to(qd, qs.shape))

@@ -67,13 +67,20 @@ class NLPDecisionMaker(DecisionMaker):
             e_s = (ee.sliding_pt - ee.pos) - g.sliding
             cost += w.k_p * w.k_pns * (e_n @ e_n + e_s @ e_s)
             dq += 2 * w.k_p * w.k_pns * (e_n @ (ee.jac_n - ee.jac) + e_s @ (ee.jac_s - ee.jac))
+        if w.k_v > 0:
+            qd_N = z[-1, n:]
+            cost += w.k_v * qd_N @ qd_N
+            G_last = self.Gam.reshape(N, 2 * n, N * n)[-1, n:]
+            dv_extra = 2 * w.k_v * qd_N @ G_last
+        else:
+            dv_extra = 0.0
         du = np.diff(np.vstack([u_prev, u]), axis=0)
         cost += w.k_u * np.sum(du**2)
         grad_u = 2 * w.k_u * du
         grad_u[:-1] -= 2 * w.k_u * du[1:]
         # d q_N / dU: the q rows of the last state block of Γ
         rows = self.Gam.reshape(N, 2 * n, N * n)[-1, :n]
-        return float(cost), grad_u.reshape(-1) + dq @ rows
+        return float(cost), grad_u.reshape(-1) + dq @ rows + dv_extra
 
     def _safety(self, U: np.ndarray, z0: np.ndarray, pred: AgentPrediction) -> tuple:
         cfg, n, N = self.config, self.robot.n, self.config.N

@@ -39,11 +39,17 @@ def discrete_model(n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True)
 class QPWeights:
-    """Objective weights of (4.10a)/(4.11): k_p, k_pns (orientation), k_u (jerk)."""
+    """Objective weights of (4.10a)/(4.11): k_p, k_pns (orientation), k_u (jerk).
+
+    ``k_v`` weights an extra terminal term k_v‖q̇_(N)‖² that is not in (4.10a): without it
+    nothing asks a redundant arm (7 joints, 6 task coordinates) to stop moving in the null
+    space once the end-effector is at its goal. 0 gives the dissertation's objective.
+    """
 
     k_p: float
     k_pns: float
     k_u: float
+    k_v: float = 0.0
 
 
 class QPProblem:
@@ -111,6 +117,8 @@ class QPProblem:
             cost += weights.k_p * weights.k_pns * (cp.sum_squares(e_n) + cp.sum_squares(e_s))
         jerk = cp.sum_squares(w[0] - dt * p["u_prev"]) + cp.sum_squares(w[1:] - w[:-1])
         cost += (weights.k_u / dt**2) * jerk  # (4.12) with u = w / Δt
+        if weights.k_v > 0:
+            cost += weights.k_v * cp.sum_squares(z[N - 1, n:])
 
         # One (capacity × 2n) parameter block per step: G_k z_(k) (fast to canonicalise).
         self.G = [cp.Parameter((capacity, 2 * n), name=f"G{k}") for k in range(N)]
@@ -265,9 +273,7 @@ class CompiledOSQP:
         status = _STATUS.get(res.info.status, "solver_error")
         # An unconverged iterate is still returned: the caller verifies every candidate plan
         # on the true SI and the bounds, so a usable iterate is not thrown away.
-        if status in ("optimal", "optimal_inaccurate", "user_limit") and np.all(
-            np.isfinite(res.x)
-        ):
+        if status in ("optimal", "optimal_inaccurate", "user_limit") and np.all(np.isfinite(res.x)):
             values = self.prog.split_solution(res.x)
             for var in self.variables:
                 var.value = values[var.id]

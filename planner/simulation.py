@@ -34,6 +34,9 @@ class RunOptions:
     S_a: float | None = None
     k_msi: float | None = None
     stop_at_goal: bool = True
+    # Agent velocity estimate: "cv" is the dissertation's (4.1)/(4.4); "cv2" the lag-free
+    # second-order difference of the last three measurements (same prediction (4.2)/(4.5)).
+    estimator: str = "cv2"
 
 
 @dataclass
@@ -76,7 +79,7 @@ def planner_config(scenario: Scenario, options: RunOptions) -> PlannerConfig:
         dt=scenario.dt,
         N=scenario.N,
         Tc=scenario.Tc,
-        weights=QPWeights(k_p=p["k_p"], k_pns=p["k_pns"], k_u=p["k_u"]),
+        weights=QPWeights(k_p=p["k_p"], k_pns=p["k_pns"], k_u=p["k_u"], k_v=p.get("k_v", 0.0)),
         epsilon=p["epsilon"],
         safety=safety,
         formulation=options.formulation,
@@ -138,10 +141,10 @@ class Simulation:
                 return centers, matrices, agents.ellipsoid_velocities(q_m, qd_m)
 
             self.estimator: Any = JointSpaceEstimator(
-                self.scenario.dt, self.scenario.Tc, through_fk
+                self.scenario.dt, self.scenario.Tc, through_fk, order=self._order
             )
         else:
-            self.estimator = TaskSpaceEstimator(self.scenario.dt, self.scenario.Tc)
+            self.estimator = TaskSpaceEstimator(self.scenario.dt, self.scenario.Tc, self._order)
         self.decision.reset()
 
     def set_options(self, options: RunOptions) -> None:
@@ -151,6 +154,10 @@ class Simulation:
         self.options = options
         self.config = planner_config(self.scenario, options)
         self.decision = make_decision_maker(self.scenario, self.config)
+
+    @property
+    def _order(self) -> int:
+        return 2 if self.options.estimator == "cv2" else 1
 
     @property
     def t(self) -> float:

@@ -84,6 +84,11 @@ def params_block(factor: float, k_po: float, k_pns: float, table: str) -> str:
         + kv("k_po", k_po, "squared S-E distance (m^2)")
         + kv("k_pns", k_pns, "weight of the normal / sliding terms of J_p (4.11)")
         + kv("k_u", 0.0025, "weight of J_u (4.12)")
+        + kv(
+            "k_v",
+            0.5,
+            "terminal k_v*|qd_N|^2, not in (4.10a): lets a redundant arm come to rest (0 = thesis)",
+        )
         + kv("epsilon", 0.5, "trust bound of the QP approximation (4.37)")
         + kv("candidate", 1, "overall safety index (3.14); chapter 5 uses candidate 1")
     )
