@@ -43,6 +43,32 @@ class AgentPrediction:
         return self.matrices if self.chance_matrices is None else self.chance_matrices
 
 
+def acceleration_estimate(history: list[np.ndarray], h: float) -> np.ndarray:
+    """Second difference (x_(k) − 2 x_(k−T_c) + x_(k−2T_c)) / h², 0 until three measurements."""
+    if len(history) < 3:
+        return np.zeros_like(history[-1])
+    return (history[-1] - 2.0 * history[-2] + history[-3]) / (h * h)
+
+
+def extrapolate(
+    history: list[np.ndarray], dt: float, Tc: int, N: int, mode: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities at l = 1..N steps ahead, (N, ...) each.
+
+    ``cv``: the dissertation's constant velocity (4.1)–(4.2) / (4.4)–(4.5); ``cv2``: constant
+    velocity from the lag-free second-order difference; ``ca``: constant acceleration from the
+    last three measurements, x + v t + a t²/2 (exact for uniformly accelerating agents, but it
+    amplifies measurement noise: use it with exact sensing).
+    """
+    h = Tc * dt
+    t = dt * np.arange(1, N + 1, dtype=float).reshape(N, *([1] * history[-1].ndim))
+    v = velocity_estimate(history, h, 1 if mode == "cv" else 2)
+    if mode != "ca":
+        return history[-1][None] + t * v[None], np.broadcast_to(v, (N, *v.shape)).copy()
+    a = acceleration_estimate(history, h)
+    return history[-1][None] + t * v[None] + 0.5 * t * t * a[None], v[None] + t * a[None]
+
+
 def velocity_estimate(history: list[np.ndarray], h: float, order: int) -> np.ndarray:
     """Velocity now from measurements h seconds apart (oldest first).
 
@@ -63,12 +89,11 @@ class TaskSpaceEstimator:
 
     Args:
         dt, Tc: control period and measurement interval in steps.
-        order: 1 for the dissertation's velocity (4.1), 2 for the lag-free second-order
-            difference (:func:`velocity_estimate`); the prediction (4.2) is the same.
+        mode: ``cv`` (the dissertation's (4.1)–(4.2)), ``cv2`` or ``ca`` (:func:`extrapolate`).
     """
 
-    def __init__(self, dt: float, Tc: int, order: int = 1) -> None:
-        self.dt, self.Tc, self.order = dt, Tc, order
+    def __init__(self, dt: float, Tc: int, mode: str = "cv") -> None:
+        self.dt, self.Tc, self.mode = dt, Tc, mode
         self._history: list[np.ndarray] = []
 
     def reset(self) -> None:
@@ -80,12 +105,11 @@ class TaskSpaceEstimator:
         if self._history and self._history[-1].shape != centers.shape:
             self._history = []
         self._history = [*self._history[-2:], centers.copy()]
-        v = velocity_estimate(self._history, self.Tc * self.dt, self.order)  # (4.1)
-        l = np.arange(1, N + 1, dtype=float)[:, None, None]
+        pos, vel = extrapolate(self._history, self.dt, self.Tc, N, self.mode)  # (4.1)–(4.2)
         return AgentPrediction(
-            centers=centers[None] + l * self.dt * v[None],  # (4.2)
+            centers=pos,
             matrices=np.broadcast_to(matrices, (N, *matrices.shape)).copy(),  # (4.3)
-            velocities=np.broadcast_to(v, (N, *v.shape)).copy(),
+            velocities=vel,
         )
 
 
@@ -94,7 +118,7 @@ class JointSpaceEstimator:
 
     Args:
         dt, Tc: control period and measurement interval in steps.
-        order: 1 for (4.4), 2 for the second-order difference (:func:`velocity_estimate`).
+        mode: ``cv`` ((4.4)–(4.5)), ``cv2`` or ``ca`` (:func:`extrapolate`).
         ellipsoids: maps master joint positions (..., n) and velocities (..., n) to its ellipsoid
             centres (..., N_o, m), matrices (..., N_o, m, m) and centre velocities (..., N_o, m).
     """
@@ -104,9 +128,9 @@ class JointSpaceEstimator:
         dt: float,
         Tc: int,
         ellipsoids: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]],
-        order: int = 1,
+        mode: str = "cv",
     ) -> None:
-        self.dt, self.Tc, self.ellipsoids, self.order = dt, Tc, ellipsoids, order
+        self.dt, self.Tc, self.ellipsoids, self.mode = dt, Tc, ellipsoids, mode
         self._history: list[np.ndarray] = []
 
     def reset(self) -> None:
@@ -115,8 +139,6 @@ class JointSpaceEstimator:
     def predict(self, q_m: np.ndarray, N: int) -> AgentPrediction:
         q_m = np.asarray(q_m, dtype=float)
         self._history = [*self._history[-2:], q_m.copy()]
-        qd = velocity_estimate(self._history, self.Tc * self.dt, self.order)  # (4.4)
-        l = np.arange(1, N + 1, dtype=float)[:, None]
-        qs = q_m[None] + l * self.dt * qd[None]  # (4.5)
-        centers, matrices, vel = self.ellipsoids(qs, np.broadcast_to(qd, qs.shape))
+        qs, qds = extrapolate(self._history, self.dt, self.Tc, N, self.mode)  # (4.4)–(4.5)
+        centers, matrices, vel = self.ellipsoids(qs, qds)
         return AgentPrediction(centers=centers, matrices=matrices, velocities=vel)

@@ -34,9 +34,10 @@ class RunOptions:
     S_a: float | None = None
     k_msi: float | None = None
     stop_at_goal: bool = True
-    # Agent velocity estimate: "cv" is the dissertation's (4.1)/(4.4); "cv2" the lag-free
-    # second-order difference of the last three measurements (same prediction (4.2)/(4.5)).
-    estimator: str = "cv2"
+    # Agent prediction (planner.agents.extrapolate): "cv" is the dissertation's constant
+    # velocity (4.1)/(4.4); "cv2" constant velocity from a lag-free difference; "ca" constant
+    # acceleration from the last three measurements (the default with exact sensing).
+    estimator: str = "ca"
 
 
 @dataclass
@@ -141,10 +142,12 @@ class Simulation:
                 return centers, matrices, agents.ellipsoid_velocities(q_m, qd_m)
 
             self.estimator: Any = JointSpaceEstimator(
-                self.scenario.dt, self.scenario.Tc, through_fk, order=self._order
+                self.scenario.dt, self.scenario.Tc, through_fk, mode=self.options.estimator
             )
         else:
-            self.estimator = TaskSpaceEstimator(self.scenario.dt, self.scenario.Tc, self._order)
+            self.estimator = TaskSpaceEstimator(
+                self.scenario.dt, self.scenario.Tc, self.options.estimator
+            )
         self.decision.reset()
 
     def set_options(self, options: RunOptions) -> None:
@@ -154,10 +157,6 @@ class Simulation:
         self.options = options
         self.config = planner_config(self.scenario, options)
         self.decision = make_decision_maker(self.scenario, self.config)
-
-    @property
-    def _order(self) -> int:
-        return 2 if self.options.estimator == "cv2" else 1
 
     @property
     def t(self) -> float:
