@@ -302,6 +302,18 @@ class DecisionMaker:
         c_a, c_b = -t.d2.reshape(N, -1), c_b.reshape(N, -1)
         return np.concatenate([c_a, c_b], axis=1), None, self._scaled_bounds(N, c_a.shape[1])
 
+    def _relaxable(self, N: int) -> np.ndarray:
+        """The part of each row's bound the QP may give up (the back-off), (N, R)."""
+        if self.config.rows == "thesis":
+            return np.zeros((N, self.n_rows))
+        tight = self._scaled_bounds(N, self.n_rows // 2)
+        sp = self.config.safety
+        exact = np.concatenate(
+            [np.full((N, self.n_rows // 2), -sp.k_dsi / sp.S_a), np.zeros((N, self.n_rows // 2))],
+            axis=1,
+        )
+        return exact - tight
+
     def _scaled_bounds(self, N: int, n_pairs: int) -> np.ndarray:
         """Bounds of the scaled rows, (N, 2·n_pairs): −k_dsi/S_a − b and −b·√(S_a/k_msi)."""
         sp, b = self.config.safety, self.config.backoff
@@ -333,8 +345,9 @@ class DecisionMaker:
         """
         N, cap = self.config.N, self._capacity
         rhs = bound - self._margin - c + np.einsum("krc,kc->kr", grad, z_lin)
+        relaxable = self._relaxable(N)
         if self.config.formulation == "qp":
-            self.qp.set_safety_rows(grad, rhs)
+            self.qp.set_safety_rows(grad, rhs, relaxable)
             return N * cap
         need = max((len(r) for r in self._selected), default=0)
         if need > cap:  # grow the fixed-shape block once (one new canonicalisation)
@@ -345,10 +358,12 @@ class DecisionMaker:
             self.rebuilds += 1
         G = np.zeros((N, cap, grad.shape[-1]))
         h = np.full((N, cap), PAD_RHS)
+        b = np.zeros((N, cap))
         for k, rows in enumerate(self._selected):  # ≤ N short fancy-index copies
             G[k, : len(rows)] = grad[k, rows]
             h[k, : len(rows)] = rhs[k, rows]
-        self.qp.set_safety_rows(G, h)
+            b[k, : len(rows)] = relaxable[k, rows]
+        self.qp.set_safety_rows(G, h, b)
         return int(sum(len(r) for r in self._selected))
 
     def _shift_selection(self) -> None:
@@ -498,7 +513,9 @@ class DecisionMaker:
             )  # fmt: skip
         for key, param in self.qp.params.items():
             self._soft.params[key].value = param.value
-        for mine, theirs in zip(self._soft.G, self.qp.G, strict=True):
+        for mine, theirs in zip(
+            self._soft.G + self._soft.backoff, self.qp.G + self.qp.backoff, strict=True
+        ):
             mine.value = theirs.value
         self._soft.solve()
         if self._soft.u.value is None:

@@ -21,6 +21,7 @@ import osqp
 import scipy.sparse as sp
 
 PAD_RHS = 1.0  # padding rows read 0·z ≤ 1: always satisfied, never active
+RELAX_PENALTY = 1e3  # price of giving up a whole step's back-off
 OSQP_SETTINGS: dict[str, float | int | bool] = {
     "eps_abs": 1e-6,
     "eps_rel": 1e-6,
@@ -123,6 +124,13 @@ class QPProblem:
         # One (capacity × 2n) parameter block per step: G_k z_(k) (fast to canonicalise).
         self.G = [cp.Parameter((capacity, 2 * n), name=f"G{k}") for k in range(N)]
         g_z = cp.hstack([self.G[k] @ z[k] for k in range(N)])
+        # Relaxable back-off: row r of step k may give up ρ_k ∈ [0, 1] of its back-off
+        # b_kr (a parameter, 0 on rows without one) at the price RELAX_PENALTY·ρ_k: the rows
+        # themselves stay hard, only the safety margin inside them is soft.
+        self.backoff = [cp.Parameter(capacity, name=f"b{k}") for k in range(N)]
+        self.relax = cp.Variable(N, name="relax")
+        g_z = g_z - cp.hstack([self.backoff[k] * self.relax[k] for k in range(N)])
+        cost += RELAX_PENALTY * cp.sum(self.relax)
         constraints = [
             z[0] == A @ p["z0"] + Bw @ w[0],  # (4.10b), k = 0
             z[1:] == z[:-1] @ A.T + w[1:] @ Bw.T,  # (4.10b), k = 1 … N−1
@@ -130,6 +138,8 @@ class QPProblem:
             z <= p["z_hi"],  # (4.40)
             w >= dt * (np.ones((N, 1)) @ cp.reshape(p["u_lo"], (1, n), order="C")),  # (4.10d)
             w <= dt * (np.ones((N, 1)) @ cp.reshape(p["u_hi"], (1, n), order="C")),
+            self.relax >= 0,
+            self.relax <= 1,
         ]
         if soft_penalty is None:
             constraints.append(g_z <= p["h"])  # (4.20)
@@ -169,11 +179,17 @@ class QPProblem:
             return "solver_error"
         return str(self.problem.status)
 
-    def set_safety_rows(self, G: np.ndarray, h: np.ndarray) -> None:
-        """Write the safety block: G (N, capacity, 2n) and h (N, capacity)."""
+    def set_safety_rows(
+        self, G: np.ndarray, h: np.ndarray, backoff: np.ndarray | None = None
+    ) -> None:
+        """Write the safety block: G (N, capacity, 2n), h (N, capacity) and the relaxable
+        back-off already subtracted from h, (N, capacity) (default 0)."""
         for k, param in enumerate(self.G):
             param.value = G[k]
         self.params["h"].value = h.reshape(-1)
+        b = np.zeros(h.shape) if backoff is None else backoff
+        for k, param in enumerate(self.backoff):
+            param.value = b[k]
 
 
 _STATUS = {
