@@ -32,6 +32,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=_positive_int, default=None, help="run exactly this many steps")
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>)")
     p.add_argument("--plots", action="store_true", help="also write path/SI/jerk PNG figures")
+    p.add_argument(
+        "--estimator",
+        choices=("ca", "cv2", "cv"),
+        default="ca",
+        help="agent prediction: ca = constant acceleration (default), cv2 = constant velocity "
+        "from a lag-free difference, cv = the dissertation's (4.1)",
+    )
     p.set_defaults(func=cmd_run)
 
 
@@ -44,7 +51,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     options = RunOptions(
-        formulation=args.formulation, candidate=args.candidate, stop_at_goal=args.steps is None
+        formulation=args.formulation,
+        candidate=args.candidate,
+        stop_at_goal=args.steps is None,
+        estimator=args.estimator,
     )
     sim = Simulation(scenario, options)
     total = args.steps or scenario.max_steps

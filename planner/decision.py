@@ -126,6 +126,7 @@ def brake_inputs(qd: np.ndarray, acc_limit: np.ndarray, dt: float, N: int) -> np
     return u
 
 
+BOUND_INSET = 1e-5  # rad, rad/s
 SOFT_PENALTY = 1e4  # exact L1 penalty of the evasive soft QP
 C_MSI_MIN = 1e-3  # m/s: floor of c_msi in the derivative of its square root
 
@@ -415,8 +416,10 @@ class DecisionMaker:
             p = self.qp.params
             p["z0"].value = z0
             p["u_prev"].value = u_prev
-            p["z_lo"].value = np.maximum(self.z_lo, z_lin - eps * self._trust)
-            p["z_hi"].value = np.minimum(self.z_hi, z_lin + eps * self._trust)
+            # State bounds pulled in by BOUND_INSET so that solver tolerance never lands a plan
+            # outside the robot's limits (a candidate must satisfy them exactly, see _candidate).
+            p["z_lo"].value = np.maximum(self.z_lo + BOUND_INSET, z_lin - eps * self._trust)
+            p["z_hi"].value = np.minimum(self.z_hi - BOUND_INSET, z_lin + eps * self._trust)
             t1 = time.perf_counter()
             status = self.qp.solve()
             t2 = time.perf_counter()
@@ -472,9 +475,7 @@ class DecisionMaker:
         u = np.clip(u, -self.robot.acc_limit, self.robot.acc_limit)
         z = rollout(z0, u, self.config.dt)  # exact states of the inputs (no solver tolerance)
         g = self.true_rows(z, pred)
-        inside = np.all((z >= self.z_lo - 1e-6) & (z <= self.z_hi + 1e-6)) and np.all(
-            np.isfinite(g)
-        )
+        inside = np.all((z >= self.z_lo) & (z <= self.z_hi)) and np.all(np.isfinite(g))
         worst = (float(g.max()) if g.size else 0.0) if inside else float("inf")
         return z, u, worst, g
 

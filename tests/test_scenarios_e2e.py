@@ -1,0 +1,95 @@
+"""End-to-end: every scenario, headless, QPS, through the CLI's own pipeline.
+
+Safety is judged on ground truth, independently of the planner: the SI of every logged state is
+recomputed from ``q``/``qd`` and the logged ground-truth agents by dense sampling of each agent's
+surface (the distance (3.6) as a minimum over sampled points, which can only overestimate d²,
+so the recomputed DSI can only underestimate; the tolerance covers the sampling error), and the
+momentum index from (3.11)–(3.12). The logged ``si`` is not used.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+from planner.robot import load_robot
+
+SCENARIOS = ["two_link_hrc", "two_link_rrc", "itri_hrc", "itri_rrc"]
+S_A_TOL = 1e-3
+
+
+def _surface_points(centers: np.ndarray, P: np.ndarray, n: int) -> np.ndarray:
+    """Dense points on each agent surface (x−c)ᵀP(x−c) = 1, (..., N_o, n_pts, m)."""
+    m = centers.shape[-1]
+    rng = np.random.default_rng(0)
+    dirs = rng.normal(size=(n, m))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    w, v = np.linalg.eigh(P)  # P = V diag(w) Vᵀ; surface = c + V diag(w^-1/2) s
+    scale = v / np.sqrt(w)[..., None, :]
+    return centers[..., None, :] + np.einsum("...ab,pb->...pa", scale, dirs)
+
+
+def recomputed_si(doc: dict) -> np.ndarray:
+    """SI per step from the logged state and ground-truth agents (candidate of the run)."""
+    robot = load_robot(doc["robot"])
+    q = np.array([s["q"] for s in doc["steps"]])
+    qd = np.array([s["qd"] for s in doc["steps"]])
+    xo = np.array(doc["agents"]["centers"])
+    P = np.array(doc["agents"]["matrices"])
+    vo = np.array(doc["agents"]["velocities"])
+    k_dsi, k_msi = doc["params"]["k_dsi"], doc["params"]["k_msi"]
+    state = robot.link_state(q, qd)
+    pts = _surface_points(xo, P, 4000 if robot.task_dim == 3 else 720)  # (T, No, n, m)
+    rel = pts[:, None] - state.center[:, :, None, None, :]  # (T, Ne, No, n, m)
+    d2 = np.einsum("tenpa,teab,tenpb->tenp", rel, state.Q, rel).min(axis=-1)
+    inside = np.einsum(
+        "tena,tnab,tenb->ten",
+        state.center[:, :, None, :] - xo[:, None],
+        P,
+        state.center[:, :, None, :] - xo[:, None],
+    )
+    d2 = np.where(inside <= 1.0, 0.0, d2)
+    dsi = 1.0 / np.maximum(d2, 1e-9)
+    r = xo[:, None] - state.center[:, :, None, :]
+    u = r / np.linalg.norm(r, axis=-1, keepdims=True)
+    p = robot.mass[None, :, None] * np.sum((state.vel[:, :, None, :] - vo[:, None]) * u, axis=-1)
+    msi = np.maximum(p, 0.0) ** 2 * dsi
+    if doc["candidate"] == 1:
+        return (k_dsi * dsi + k_msi * msi).reshape(len(q), -1).max(axis=1)
+    return np.maximum(k_dsi * dsi, k_msi * msi).reshape(len(q), -1).max(axis=1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_scenario_reaches_goal_safely_with_qps(name: str, tmp_path: Path) -> None:
+    out = tmp_path / name
+    assert main(["run", name, "--formulation", "qps", "--out", str(out)]) == 0
+    doc = json.loads((out / "log.json").read_text())
+    summary = doc["summary"]
+    assert summary["reached_goal"], summary
+    last = doc["steps"][-1]
+    assert np.linalg.norm(np.array(last["ee"]) - np.array(doc["goal"]["position"])) <= 0.01
+    assert np.max(np.abs(last["qd"])) <= 0.01
+    si = recomputed_si(doc)
+    assert si.max() <= doc["params"]["S_a"] + S_A_TOL, (int(si.argmax()), float(si.max()))
+    robot = load_robot(doc["robot"])
+    q = np.array([s["q"] for s in doc["steps"]])
+    qd = np.array([s["qd"] for s in doc["steps"]])
+    qdd = np.array([s["qdd"] for s in doc["steps"]])
+    assert np.all(q >= robot.q_lower - 1e-9) and np.all(q <= robot.q_upper + 1e-9)
+    assert np.all(np.abs(qd) <= robot.qd_limit + 1e-9)
+    assert np.all(np.abs(qdd) <= robot.acc_limit + 1e-9)
+    assert (out / "summary.json").exists()
+
+
+def test_recomputed_si_agrees_with_the_planner_on_a_short_run(tmp_path: Path) -> None:
+    """The independent recomputation and the planner's own (logged) SI agree closely."""
+    out = tmp_path / "short"
+    assert main(["run", "itri_hrc", "--steps", "40", "--out", str(out)]) == 0
+    doc = json.loads((out / "log.json").read_text())
+    logged = np.array([s["si"] for s in doc["steps"]])
+    np.testing.assert_allclose(recomputed_si(doc), logged, rtol=2e-3, atol=1e-6)
