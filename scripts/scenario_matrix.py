@@ -90,8 +90,9 @@ def main(argv: list[str] | None = None) -> None:
             f"\nNLP on two_link_hrc: goal at step {s['steps_to_goal']} (thesis 334), max SI "
             f"{s['max_si']:.4f}, max |jerk| {s['max_abs_jerk']:.0f}, replan median "
             f"{1e3 * s['replan_time_median_s']:.0f} ms. Largest end-effector path deviation: "
-            f"NLP–QP {_path_deviation(nlp, qp) * 100:.1f} cm, NLP–QPS "
-            f"{_path_deviation(nlp, qps) * 100:.1f} cm, QP–QPS {_path_deviation(qp, qps) * 100:.1f} cm.\n"
+            f"NLP–QP {_path_deviation(nlp, qp) * 100:.1f} cm, "
+            f"NLP–QPS {_path_deviation(nlp, qps) * 100:.1f} cm, "
+            f"QP–QPS {_path_deviation(qp, qps) * 100:.1f} cm.\n"
         )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "matrix.md").write_text(text)
