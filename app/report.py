@@ -7,8 +7,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from planner.scenario import Scenario
 
+from planner.scenario import Scenario
 from planner.simulation import RunLog, Simulation, summarize
 
 

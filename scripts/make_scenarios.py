@@ -151,8 +151,8 @@ def two_link_hrc() -> str:
         "# 0.15, 0.03, long axis along x) the hands. The right hand reaches from the body into\n"
         "# the robot's path; the left hand's centre starts at (0.65, -0.22), moves along -x until\n"
         "# its leftmost point reaches x = 0.3 (centre 0.45), pauses and returns (minimum-jerk\n"
-        "# segments: a bell-shaped speed, out at peak 0.19 m/s, Fig. 2.8). While it is out, E is not\n"
-        "# collision-free for either elbow branch: the robot has to back off and wait.\n"
+        "# segments: a bell-shaped speed, out at peak 0.19 m/s, Fig. 2.8). While it is out, E is\n"
+        "# not collision-free for either elbow branch: the robot has to back off and wait.\n"
         "[agents]\n" + kv("kind", "human") + kv("model", "ellipsoids")
     )
     body = [(0.82, -0.18), (0.82, -0.06), (0.82, 0.06), (0.82, 0.18), (0.92, -0.06), (0.92, 0.06)]
