@@ -1,0 +1,160 @@
+"""Decision-making block: compile once, QPS selection by brute force, equivalent row forms,
+momentum gradients, fallbacks."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import cvxpy as cp
+import numpy as np
+import pytest
+
+from planner.agents import AgentPrediction
+from planner.decision import DecisionMaker, momentum_gradient
+from planner.safety import SafetyParams, evaluate
+from planner.scenario import load_scenario
+from planner.simulation import RunOptions, Simulation, planner_config
+
+
+def _sim(name: str, formulation: str) -> Simulation:
+    return Simulation(load_scenario(name), RunOptions(formulation=formulation))
+
+
+def test_no_recanonicalization_across_replans(monkeypatch: pytest.MonkeyPatch) -> None:
+    sim = _sim("itri_hrc", "qp")
+    sim.step()  # first replan compiles the problem
+    calls: list[int] = []
+    original = cp.Problem.get_problem_data
+
+    def counting(self, *a, **kw):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return original(self, *a, **kw)
+
+    monkeypatch.setattr(cp.Problem, "get_problem_data", counting)
+    for _ in range(5 * sim.config.Tc):
+        sim.step()
+    assert len(sim.log.replans) == 6
+    assert calls == []
+
+
+def test_qps_selection_is_the_brute_force_set_of_almost_active_rows() -> None:
+    sim = _sim("two_link_hrc", "qps")
+    for _ in range(60):  # into the part of the run where rows are active
+        sim.step()
+    dm: DecisionMaker = sim.decision
+    z = sim.plan.z
+    pred = sim.prediction
+    sp = dm.config.safety
+    robot = dm.robot
+    n = robot.n
+    expected = []
+    for k in range(dm.config.N):  # brute force: one pair at a time
+        rows_a, rows_b = [], []
+        for j in range(robot.n_ell):
+            for i in range(pred.centers.shape[1]):
+                state = robot.link_state(z[k, :n], z[k, n:])
+                t = evaluate(
+                    robot,
+                    state,
+                    pred.centers[k, i : i + 1],
+                    pred.matrices[k, i : i + 1],
+                    pred.velocities[k, i : i + 1],
+                    sp,
+                )
+                rows_a.append(float(t.g_a[j, 0]))
+                rows_b.append(float(t.g_b[j, 0]))
+        g = np.array(rows_a + rows_b)
+        expected.append(set(np.flatnonzero(sp.S_a - g <= dm.config.qps_threshold).tolist()))
+    got = [set(r.tolist()) for r in dm._selected]
+    assert got == expected
+
+
+@pytest.mark.parametrize("candidate", [1, 2])
+def test_scaled_rows_have_the_feasible_set_of_the_thesis_rows(candidate: int) -> None:
+    scenario = load_scenario("two_link_hrc")
+    base = planner_config(scenario, RunOptions(formulation="qp", candidate=candidate))
+    cfg_t = replace(base, rows="thesis")
+    cfg_s = replace(base, rows="scaled", backoff=0.0)
+    goal = None
+    dm_t = DecisionMaker(scenario.robot, cfg_t, goal, scenario.agents.n_agents)  # type: ignore[arg-type]
+    dm_s = DecisionMaker(scenario.robot, cfg_s, goal, scenario.agents.n_agents)  # type: ignore[arg-type]
+    rng = np.random.default_rng(0)
+    N, n = base.N, scenario.robot.n
+    snap = scenario.agents.snapshot(0)
+    for _ in range(20):
+        z = np.concatenate([rng.uniform(-2.5, 2.5, (N, n)), rng.uniform(-1.2, 1.2, (N, n))], axis=1)
+        vel = rng.normal(scale=0.3, size=snap.velocities.shape)
+        pred = AgentPrediction(
+            centers=np.broadcast_to(snap.centers, (N, *snap.centers.shape)),
+            matrices=np.broadcast_to(snap.matrices, (N, *snap.matrices.shape)),
+            velocities=np.broadcast_to(vel, (N, *vel.shape)),
+        )
+        c_t, _, b_t = dm_t._safety_rows_values(z, pred)
+        c_s, _, b_s = dm_s._safety_rows_values(z, pred)
+        R = c_t.shape[1] // 2
+        ok_t = (c_t[:, :R] <= b_t[:, :R]) & (c_t[:, R:] <= b_t[:, R:])
+        ok_s = (c_s[:, :R] <= b_s[:, :R]) & (c_s[:, R:] <= b_s[:, R:])
+        margin = np.minimum(np.abs(c_t - b_t)[:, :R], np.abs(c_t - b_t)[:, R:])
+        clear = margin > 1e-9  # ignore pairs exactly on the boundary
+        assert np.array_equal(ok_t[clear], ok_s[clear])
+
+
+def test_momentum_gradient_matches_central_differences() -> None:
+    scenario = load_scenario("itri_hrc")
+    robot = scenario.robot
+    rng = np.random.default_rng(3)
+    snap = scenario.agents.snapshot(50)
+    vel = rng.normal(scale=0.2, size=snap.velocities.shape)
+    z = np.concatenate([rng.uniform(-0.8, 0.8, robot.n), rng.uniform(-1, 1, robot.n)])
+    n = robot.n
+
+    def p_of(zz: np.ndarray) -> np.ndarray:
+        state = robot.link_state(zz[:n], zz[n:])
+        sp = SafetyParams()
+        return evaluate(robot, state, snap.centers, snap.matrices, vel, sp).p
+
+    state = robot.link_state(z[:n], z[n:])
+    analytic = momentum_gradient(robot, state, snap.centers, vel)
+    h = 1e-6
+    for c in range(2 * n):
+        e = np.zeros(2 * n)
+        e[c] = h
+        numeric = (p_of(z + e) - p_of(z - e)) / (2 * h)
+        np.testing.assert_allclose(analytic[..., c], numeric, atol=1e-6, rtol=1e-5)
+
+
+def test_unavoidable_violation_brakes_within_limits() -> None:
+    sim = _sim("two_link_hrc", "qps")
+    for _ in range(30):
+        sim.step()
+    robot = sim.robot
+    n = robot.n
+    # Put every agent onto the robot's second link ellipsoid: no plan can satisfy SI <= S_a.
+    center = robot.link_state(sim.z[:n], sim.z[n:]).center[1]
+    base = sim.scenario.agents
+
+    class OnTheRobot:
+        kind, n_agents, dim, groups, radii = "human", base.n_agents, base.dim, {}, base.radii
+
+        def snapshot(self, step: int):  # type: ignore[no-untyped-def]
+            s = base.snapshot(step)
+            return type(s)(
+                centers=np.broadcast_to(center, s.centers.shape).copy(),
+                matrices=s.matrices,
+                velocities=np.zeros_like(s.velocities),
+            )
+
+        def rotations(self, step: int) -> np.ndarray:
+            return base.rotations(step)
+
+    sim.scenario = replace(sim.scenario, agents=OnTheRobot())
+    speeds = []
+    for _ in range(30):
+        rec = sim.step()
+        speeds.append(np.abs(rec.qd).max())
+        assert np.all(np.isfinite(rec.q))
+        assert np.all(np.abs(rec.qdd) <= robot.acc_limit + 1e-9)
+        assert np.all(np.abs(rec.qd) <= robot.qd_limit + 1e-9)
+    fallbacks = {r["fallback"] for r in sim.log.replans[-10:]}
+    assert fallbacks & {"brake", "evade", "kept_previous"}
+    assert speeds[-1] <= speeds[0] + 1e-9  # it slows down instead of pressing on
