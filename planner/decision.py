@@ -346,7 +346,7 @@ class DecisionMaker:
         """
         N, cap = self.config.N, self._capacity
         rhs = bound - self._margin - c + np.einsum("krc,kc->kr", grad, z_lin)
-        relaxable = self._relaxable(N)
+        relaxable = self._relaxable(N) + self._margin  # back-offs are soft, the rows hard
         if self.config.formulation == "qp":
             self.qp.set_safety_rows(grad, rhs, relaxable)
             return N * cap
