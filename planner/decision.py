@@ -127,6 +127,7 @@ def brake_inputs(qd: np.ndarray, acc_limit: np.ndarray, dt: float, N: int) -> np
 
 
 BOUND_INSET = 1e-5  # rad, rad/s
+ROW_NORM_FLOOR = 1e-9
 SOFT_PENALTY = 1e4  # exact L1 penalty of the evasive soft QP
 C_MSI_MIN = 1e-3  # m/s: floor of c_msi in the derivative of its square root
 
@@ -347,6 +348,10 @@ class DecisionMaker:
         N, cap = self.config.N, self._capacity
         rhs = bound - self._margin - c + np.einsum("krc,kc->kr", grad, z_lin)
         relaxable = self._relaxable(N) + self._margin  # back-offs are soft, the rows hard
+        # Each row divided by the norm of its gradient: the same half-space, far better
+        # conditioned for OSQP (gradients span many orders of magnitude near the agents).
+        scale = 1.0 / np.maximum(np.linalg.norm(grad, axis=-1), ROW_NORM_FLOOR)
+        grad, rhs, relaxable = grad * scale[..., None], rhs * scale, relaxable * scale
         if self.config.formulation == "qp":
             self.qp.set_safety_rows(grad, rhs, relaxable)
             return N * cap
@@ -404,7 +409,7 @@ class DecisionMaker:
         eps = cfg.epsilon
         p = self.qp.params
         status, n_rows, passes = "not_solved", 0, 0
-        best: tuple[np.ndarray, np.ndarray, float] | None = None
+        best: tuple[np.ndarray, np.ndarray, float, np.ndarray] | None = None
         for passes in range(1, cfg.max_passes + 1):
             t0 = time.perf_counter()
             c, grad, bound = self._safety_rows(z_lin, pred)
@@ -431,7 +436,7 @@ class DecisionMaker:
             if cfg.formulation == "qps":
                 self._select_from(g, union=passes > 1 or worst > S_a + cfg.violation_tol)
             if best is None or worst < best[2]:
-                best = (z, u, worst)
+                best = (z, u, worst, g)
             if worst <= S_a + cfg.violation_tol:
                 break
             # Verification failed: back off the violated rows by their excess, re-linearise
@@ -445,12 +450,16 @@ class DecisionMaker:
         result_z: np.ndarray
         fallback = None
         if best is not None and best[2] <= S_a + cfg.violation_tol:
-            result_z, result_u, max_si = best
+            result_z, result_u, max_si, g_result = best
         else:
             t0 = time.perf_counter()
             result_z, result_u, max_si, fallback = self._fallback(z0, pred)
             solve_s += time.perf_counter() - t0
             status = f"{status}->{fallback}"
+        if cfg.formulation == "qps":  # section 4.6: near-active rows of the plan handed on
+            if fallback is not None:
+                g_result = self.true_rows(result_z, pred)
+            self._select_from(g_result)
         self.prev = (result_z, result_u)
         return ReplanResult(
             z=result_z,

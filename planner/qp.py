@@ -22,11 +22,14 @@ import scipy.sparse as sp
 
 PAD_RHS = 1.0  # padding rows read 0·z ≤ 1: always satisfied, never active
 RELAX_PENALTY = 1e3  # price of giving up a whole step's back-off
+# Loose ADMM tolerances with polishing: polishing recovers the exact active-set solution, and
+# every plan is verified on the true SI and the bounds afterwards anyway (planner.decision).
 OSQP_SETTINGS: dict[str, float | int | bool] = {
-    "eps_abs": 1e-6,
-    "eps_rel": 1e-6,
-    "max_iter": 20000,
+    "eps_abs": 1e-3,
+    "eps_rel": 1e-3,
+    "max_iter": 4000,
     "polishing": True,
+    "polish_refine_iter": 5,
 }
 
 
@@ -251,6 +254,7 @@ class CompiledOSQP:
         self._P.sort_indices()
         self.settings = settings
         self.solver: osqp.OSQP | None = None
+        self.last_iterations = 0
 
     def _vector(self) -> np.ndarray:
         prog = self.prog
@@ -286,6 +290,7 @@ class CompiledOSQP:
         else:
             self.solver.update(q=q, l=lower, u=upper, Ax=A.data)
         res = self.solver.solve(raise_error=False)
+        self.last_iterations = int(res.info.iter)
         status = _STATUS.get(res.info.status, "solver_error")
         # An unconverged iterate is still returned: the caller verifies every candidate plan
         # on the true SI and the bounds, so a usable iterate is not thrown away.

@@ -10,6 +10,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 
@@ -249,12 +250,57 @@ def _number_list(path: Path, key: str, value: object, length: int | None = None)
     return arr
 
 
+def _check_chain(urdf_path: Path, chain: Chain) -> None:
+    """Joint limits and geometry of a parsed URDF: one SpecError naming the joint."""
+    if chain.n == 0:
+        raise SpecError(f"{urdf_path}: no revolute joint")
+    # The parser reads a missing <limit> or velocity="0" as "unbounded": a revolute joint must
+    # state its limits (URDF spec), so look at the XML itself.
+    try:
+        root = ElementTree.parse(urdf_path).getroot()
+    except (ElementTree.ParseError, OSError) as exc:
+        raise SpecError(f"{urdf_path}: cannot parse URDF ({exc})") from None
+    for joint in root.iter("joint"):
+        if joint.get("type") != "revolute":
+            continue
+        name = joint.get("name")
+        limit = joint.find("limit")
+        if limit is None:
+            raise SpecError(
+                f"{urdf_path}: joint {name!r} limit: missing (a revolute joint needs one)"
+            )
+        for key in ("lower", "upper", "velocity"):
+            if limit.get(key) is None:
+                raise SpecError(f"{urdf_path}: joint {name!r} limit: missing {key}")
+        try:
+            velocity = float(limit.get("velocity", ""))
+        except ValueError:
+            raise SpecError(
+                f"{urdf_path}: joint {name!r} limit: velocity must be a number"
+            ) from None
+        if not velocity > 0:
+            raise SpecError(f"{urdf_path}: joint {name!r} limit: velocity must be positive")
+    for j, name in enumerate(chain.joint_names):
+        lo, hi, vel = chain.lower[j], chain.upper[j], chain.velocity[j]
+        if not lo < hi:  # also NaN
+            raise SpecError(
+                f"{urdf_path}: joint {name!r} limit: lower ({lo:g}) must be below upper ({hi:g})"
+            )
+        if not vel > 0:  # also NaN
+            raise SpecError(f"{urdf_path}: joint {name!r} limit: velocity must be positive")
+        if not np.all(np.isfinite(chain.joint_axis[j])):
+            raise SpecError(f"{urdf_path}: joint {name!r} axis: must be a non-zero finite vector")
+    if not np.all(np.isfinite(chain.joint_offset)) or not np.all(np.isfinite(chain.link_offset)):
+        raise SpecError(f"{urdf_path}: origin: every xyz and rpy must be finite")
+
+
 def load_robot(name_or_path: str | Path) -> Robot:
     """Load ``robots/<name>.toml`` (or a spec file path) and its URDF.
 
     Raises:
-        SpecError: a missing file or key, a wrong type, a non-finite or non-positive value; the
-            message names the file and the key.
+        SpecError: a missing, unreadable or non-UTF-8 file, a missing key, a wrong type, a
+            non-finite or non-positive value, URDF joint limits with lower ≥ upper or a
+            non-positive velocity, a zero joint axis; the message names the file and the key.
     """
     path = Path(name_or_path)
     if path.suffix != ".toml":
@@ -263,9 +309,13 @@ def load_robot(name_or_path: str | Path) -> Robot:
             known = ", ".join(sorted(p.stem for p in ROBOTS_DIR.glob("*.toml")))
             raise SpecError(f"unknown robot {str(name_or_path)!r}; known robots: {known}")
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise SpecError(f"{path}: no such robot spec") from None
+    except UnicodeDecodeError as exc:
+        raise SpecError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise SpecError(f"{path}: cannot read ({exc.strerror or exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"{path}: TOML syntax error: {exc}") from None
 
@@ -283,13 +333,18 @@ def load_robot(name_or_path: str | Path) -> Robot:
     urdf_path = path.parent / str(get("urdf", str))
     if not urdf_path.exists():
         raise SpecError(f"{path}: urdf: no such file {urdf_path}")
-    chain = Chain.from_urdf(urdf_path)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a zero axis is reported below
+        chain = Chain.from_urdf(urdf_path)
+    _check_chain(urdf_path, chain)
     task_dim = int(get("task_dim", int))  # type: ignore[arg-type]
     if task_dim not in (2, 3):
         raise SpecError(f"{path}: task_dim must be 2 or 3, got {task_dim}")
-    if np.any(chain.lower >= chain.upper):
-        raise SpecError(f"{urdf_path}: joint limits: lower must be below upper")
-    ee_link = chain.link_index(str(get("ee_link", str)))
+    try:
+        ee_link = chain.link_index(str(get("ee_link", str)))
+    except SpecError as exc:
+        if str(exc).startswith(str(path)):
+            raise
+        raise SpecError(f"{path}: ee_link: {exc}") from None
     limits = get("limits", dict)
     acc = _number_list(path, "limits.acceleration", limits.get("acceleration"), chain.n)  # type: ignore[union-attr]
     if np.any(acc <= 0):

@@ -102,6 +102,7 @@ class SafetyTerms:
         overlap: the agent contains the link origin.
         grad_a, grad_b: ∂g_a/∂z and ∂g_b/∂z with z = (q, q̇), (..., N_e, N_o, 2n); None unless
             ``gradients=True``.
+        grad_p: ∂p_ji/∂z of (3.11), (..., N_e, N_o, 2n); None unless ``gradients=True``.
     """
 
     d2: np.ndarray
@@ -117,6 +118,7 @@ class SafetyTerms:
     overlap: np.ndarray
     grad_a: np.ndarray | None = None
     grad_b: np.ndarray | None = None
+    grad_p: np.ndarray | None = None
 
 
 def evaluate(
@@ -138,7 +140,8 @@ def evaluate(
         agent_P: agent ellipsoid matrices P_i, (..., N_o, m, m).
         agent_vel: agent centre velocities ẋ_oi, (..., N_o, m).
         params: weights, threshold and candidate.
-        gradients: also compute grad_a, grad_b (analytic, see the module docstring).
+        gradients: also compute grad_a, grad_b and grad_p (analytic, see the module
+            docstring; grad_p shares their per-link rows, so it costs one more small product).
 
     Returns:
         :class:`SafetyTerms` with the broadcast batch of the state and the agents.
@@ -196,11 +199,12 @@ def evaluate(
     g_b = g_a + k_msi * msi_bar if params.candidate == 1 else k_msi * msi_bar
     si, dsi_term, msi_term = _overall(g_a, k_msi * msi, params.candidate)
 
-    grad_a = grad_b = None
+    grad_a = grad_b = grad_p = None
     if gradients:
         yg = np.where(overlap, y, np.stack(y_t))  # x_o stands in for x_t at overlap
-        grads = _gradients(robot, state, params, batch, nb, (yg, u, dv, dvu, inv_dist, p, d2e))
-        grad_a, grad_b = (gr.reshape(*batch, n_e, n_o, 2 * n) for gr in grads)
+        pieces = (yg, u, dv, dvu, inv_dist, p, d2e)
+        grads = _gradients(robot, state, params, batch, nb, pieces, momentum=True)
+        grad_a, grad_b, grad_p = (gr.reshape(*batch, n_e, n_o, 2 * n) for gr in grads)
     pair = (*batch, n_e, n_o)
     return SafetyTerms(
         d2=d2.reshape(pair),
@@ -216,6 +220,7 @@ def evaluate(
         overlap=overlap.reshape(pair),
         grad_a=grad_a,
         grad_b=grad_b,
+        grad_p=grad_p,
     )
 
 
@@ -257,8 +262,11 @@ def _gradients(
     batch: tuple[int, ...],
     nb: int,
     pieces: tuple,
+    *,
+    momentum: bool = False,
 ) -> np.ndarray:
-    """Analytic ∂g_a/∂z and ∂g_b/∂z as one array (2, b, N_e, N_o, 2n).
+    """Analytic ∂g_a/∂z and ∂g_b/∂z as one array (2, b, N_e, N_o, 2n); with ``momentum`` also
+    ∂p/∂z as a third entry, (3, b, N_e, N_o, 2n).
 
     Every gradient row is a per-pair combination of per-link rows (J_c, ∂ẋ_c/∂q, Rᵀ J_c and the
     masked Rᵀ z_k), so both are one batched product left (2, b, N_e, N_o, K) @ right
@@ -308,12 +316,18 @@ def _gradients(
         c_d = c_d + c_a
     v = np.concatenate([yg / lam.T[:, None, :, None], omega])  # rows 2m … 3m + r
     cpu = c_p * u
-    left = np.zeros((2, k_rows, nb, n_e, n_o))  # built component-first, then transposed
+    left = np.zeros((3 if momentum else 2, k_rows, nb, n_e, n_o))  # component-first
+    w = (dvu * u - dv) * inv_dist
     left[0, 2 * m : 3 * m + r] = c_a * v
-    left[1, :m] = c_p * ((dvu * u - dv) * inv_dist)
+    left[1, :m] = c_p * w
     left[1, m : 2 * m] = cpu
     left[1, 2 * m : 3 * m + r] = c_d * v
     left[1, 3 * m + r :] = cpu
+    if momentum:  # ∂p = M [wᵀ J_c + uᵀ ∂ẋ_c/∂q, uᵀ J_c]
+        mu = robot.mass[:, None] * u
+        left[2, :m] = robot.mass[:, None] * w
+        left[2, m : 2 * m] = mu
+        left[2, 3 * m + r :] = mu
     return np.ascontiguousarray(left.transpose(0, 2, 3, 4, 1)) @ right
 
 

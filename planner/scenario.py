@@ -7,7 +7,8 @@ checks by forward kinematics but never recomputes), the agents' true motion and 
 
 File layout (every number finite; see the four shipped files for complete examples)::
 
-    name, description, robot, dt, Tc, N, max_steps
+    name, description, robot (a name in robots/ or a spec path, relative to the scenario's folder),
+    dt, Tc (≤ N), N, max_steps
     [params]   k_dsi, k_msi, S_a, k_p_factor, k_po, k_pns, k_u, epsilon, candidate (1 | 2)
                (k_p = k_p_factor · N / k_po; further numeric keys are passed through)
     [start], [goal]   position (m), q (n), optional normal and sliding (3-D robots, unit axes)
@@ -55,7 +56,7 @@ from planner.world import (
 POSE_TOL = 1e-4
 
 _REQUIRED_PARAMS = ("k_dsi", "k_msi", "S_a", "k_p_factor", "k_po", "k_pns", "k_u", "epsilon")
-_POSITIVE_PARAMS = ("k_dsi", "S_a", "k_p_factor", "k_po", "k_u", "epsilon")
+_POSITIVE_PARAMS = ("k_dsi", "k_msi", "S_a", "k_p_factor", "k_po", "k_u", "epsilon")
 
 
 @dataclass(frozen=True)
@@ -212,6 +213,14 @@ def _unit(reader: _Reader, v: np.ndarray, key: str) -> np.ndarray:
     if abs(norm - 1.0) > POSE_TOL:
         raise reader.fail(key, f"must be a unit vector (norm {norm:.6g})")
     return v / norm
+
+
+def _robot_ref(reader: _Reader, value: str) -> str | Path:
+    """A robot name (``robots/<name>.toml``) or a spec path, relative to the scenario's folder."""
+    if not value.endswith(".toml"):
+        return value
+    path = Path(value)
+    return path if path.is_absolute() else reader.path.parent / path
 
 
 def _pose(
@@ -414,7 +423,7 @@ def _robot_agents(reader: _Reader, agents: dict, slave: Robot, dt: float) -> Mas
         },
     )
     try:
-        master = load_robot(reader.string(agents, "robot", pre))
+        master = load_robot(_robot_ref(reader, reader.string(agents, "robot", pre)))
     except SpecError as exc:
         raise reader.fail(pre + "robot", str(exc)) from None
     m = master.task_dim
@@ -500,9 +509,10 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     """Load and validate a scenario by name (``static_scenarios/<name>.toml``) or path.
 
     Raises:
-        SpecError: unknown scenario, TOML syntax error, missing key, wrong type, non-finite or
-            out-of-range number, unknown robot, start/goal outside the joint limits or not
-            reproduced by the stored q, malformed agents; the message names the file and key.
+        SpecError: unknown scenario, unreadable or non-UTF-8 file, TOML syntax error, missing
+            key, wrong type, non-finite or out-of-range number (T_c > N included), unknown robot,
+            start/goal outside the joint limits or not reproduced by the stored q, malformed
+            agents; the message names the file and key.
     """
     path = Path(name_or_path)
     if path.suffix != ".toml":
@@ -513,9 +523,13 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
                 f"{', '.join(list_scenarios())}"
             )
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise SpecError(f"{path}: no such scenario file") from None
+    except UnicodeDecodeError as exc:
+        raise SpecError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise SpecError(f"{path}: cannot read ({exc.strerror or exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"{path}: TOML syntax error: {exc}") from None
     reader = _Reader(path)
@@ -540,12 +554,14 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     name = reader.string(data, "name")
     description = reader.string(data, "description", default="")
     try:
-        robot = load_robot(reader.string(data, "robot"))
+        robot = load_robot(_robot_ref(reader, reader.string(data, "robot")))
     except SpecError as exc:
         raise reader.fail("robot", str(exc)) from None
     dt = reader.number(data, "dt", positive=True)
     Tc = reader.integer(data, "Tc")
     N = reader.integer(data, "N")
+    if Tc > N:
+        raise reader.fail("Tc", f"must not exceed the horizon N = {N} (got {Tc})")
     max_steps = reader.integer(data, "max_steps")
     params, candidate = _params(reader, data, N)
     start_pos, q_start, start_normal, start_sliding = _pose(reader, data, "start", robot)
