@@ -22,14 +22,15 @@ import scipy.sparse as sp
 
 PAD_RHS = 1.0  # padding rows read 0·z ≤ 1: always satisfied, never active
 RELAX_PENALTY = 1e3  # price of giving up a whole step's back-off
-# Loose ADMM tolerances with polishing: polishing recovers the exact active-set solution, and
+# ADMM tolerances with polishing (which recovers the exact active-set solution when it succeeds);
 # every plan is verified on the true SI and the bounds afterwards anyway (planner.decision).
+# Measured on itri_rrc (QPS, 300 steps): 1e-3 left 88 fallbacks and an SI of 1.14 on ground
+# truth, 1e-4 33 fallbacks, 1e-5 10 fallbacks (max SI 0.988) at ~2x the iterations of 1e-4.
 OSQP_SETTINGS: dict[str, float | int | bool] = {
-    "eps_abs": 1e-3,
-    "eps_rel": 1e-3,
-    "max_iter": 4000,
+    "eps_abs": 1e-5,
+    "eps_rel": 1e-5,
+    "max_iter": 10000,
     "polishing": True,
-    "polish_refine_iter": 5,
 }
 
 
