@@ -116,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_run(sub)
     _add_serve(sub)
+    from app import bench
+
+    bench.register(sub)
     return parser
 
 

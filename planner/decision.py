@@ -23,7 +23,7 @@ import numpy as np
 
 from planner.agents import AgentPrediction
 from planner.qp import PAD_RHS, QPProblem, QPWeights, discrete_model
-from planner.robot import LinkState, Robot
+from planner.robot import Robot
 from planner.safety import SafetyParams, evaluate
 
 
@@ -152,29 +152,6 @@ def _momentum_margin(robot: Robot, pred: AgentPrediction, N: int) -> np.ndarray 
     return robot.mass[None, :, None] * pred.momentum_margin[:N, None, :]
 
 
-def momentum_gradient(
-    robot: Robot, state: LinkState, centers: np.ndarray, velocities: np.ndarray
-) -> np.ndarray:
-    """∂p_ji/∂z of (3.11) with z = (q, q̇), shape (..., N_e, N_o, 2n).
-
-    ∂p/∂q̇ = M J_cᵀ u and ∂p/∂q = M [(∂ẋ_c/∂q)ᵀ u + J_cᵀ w], w = −(Δv − (Δv·u) u)/‖x_o − c‖,
-    Δv = ẋ_c − ẋ_o; u := 0 where x_o = c (p := 0 there).
-    """
-    rel = centers[..., None, :, :] - state.center[..., :, None, :]  # (..., N_e, N_o, m)
-    dist = np.linalg.norm(rel, axis=-1, keepdims=True)
-    safe = np.where(dist > 0, dist, 1.0)
-    u = np.where(dist > 0, rel / safe, 0.0)
-    dv = state.vel[..., :, None, :] - velocities[..., None, :, :]
-    w = -(dv - np.sum(dv * u, axis=-1, keepdims=True) * u) / safe
-    w = np.where(dist > 0, w, 0.0)
-    mass = robot.mass[:, None, None]
-    dq = np.einsum("...eom,...emn->...eon", u, state.dvel_dq) + np.einsum(
-        "...eom,...emn->...eon", w, state.jac
-    )
-    dqd = np.einsum("...eom,...emn->...eon", u, state.jac)
-    return mass * np.concatenate([dq, dqd], axis=-1)
-
-
 class DecisionMaker:
     """Receding-horizon planner for one robot (QP / QPS; NLP lives in :mod:`planner.nlp`)."""
 
@@ -191,7 +168,7 @@ class DecisionMaker:
         self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (z, u) of the last plan
         self._selected: list[np.ndarray] = [np.zeros(0, int) for _ in range(N)]
         self._margin = np.zeros((N, self.n_rows))
-        self._soft: QPProblem | None = None
+        self._soft: QPProblem | None = self._build_soft(self._capacity)
         # Trust bound ε (4.39)–(4.40) per state entry: on q always; on q̇ only for the thesis
         # rows, since the scaled rows and J_p (4.24) are exactly linear in q̇.
         n = robot.n
@@ -208,6 +185,17 @@ class DecisionMaker:
         qp.params["u_lo"].value = -r.acc_limit
         qp.params["u_hi"].value = r.acc_limit
         return qp
+
+    def _build_soft(self, capacity: int) -> QPProblem:
+        """The soft-constrained twin of the QP (the evasive fallback), compiled up front."""
+        r, c = self.robot, self.config
+        soft = QPProblem(
+            n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=capacity, weights=c.weights,
+            soft_penalty=SOFT_PENALTY,
+        )  # fmt: skip
+        soft.params["u_lo"].value = -r.acc_limit
+        soft.params["u_hi"].value = r.acc_limit
+        return soft
 
     def reset(self) -> None:
         """Forget the previous plan and the QPS selection."""
@@ -279,7 +267,7 @@ class DecisionMaker:
         # ∂d² from ∂(k_dsi/d²_e) = −k_dsi ∂d²/d²_e² (exact, also where d² is floored).
         d2e = np.maximum(terms.d2, sp.d2_floor)
         grad_d2 = -terms.grad_a * (d2e**2 / sp.k_dsi)[..., None]
-        grad_p = momentum_gradient(self.robot, state, pred.centers, pred.velocities)
+        grad_p = terms.grad_p  # = momentum_gradient(...), from the same per-link rows
         c_msi, dc_dd2 = _momentum_bound(terms.d2, sp)
         c_a, g_a = -terms.d2, -grad_d2
         c_b = terms.p - c_msi + _momentum_margin(self.robot, pred, len(z_lin))
@@ -516,11 +504,7 @@ class DecisionMaker:
     ) -> tuple[np.ndarray, np.ndarray, float] | None:
         """Solve the soft-constrained twin of the last QP (same parameter values)."""
         if self._soft is None or self._soft.capacity != self.qp.capacity:
-            r, c = self.robot, self.config
-            self._soft = QPProblem(
-                n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=self.qp.capacity,
-                weights=c.weights, soft_penalty=SOFT_PENALTY,
-            )  # fmt: skip
+            self._soft = self._build_soft(self.qp.capacity)
         for key, param in self.qp.params.items():
             self._soft.params[key].value = param.value
         for mine, theirs in zip(

@@ -188,12 +188,13 @@ class QPProblem:
     ) -> None:
         """Write the safety block: G (N, capacity, 2n), h (N, capacity) and the relaxable
         back-off already subtracted from h, (N, capacity) (default 0)."""
+        # save_value skips CVXPY's per-assignment validation (shapes are fixed by construction).
         for k, param in enumerate(self.G):
-            param.value = G[k]
-        self.params["h"].value = h.reshape(-1)
+            param.save_value(np.ascontiguousarray(G[k], dtype=float))
+        self.params["h"].save_value(np.asarray(h, dtype=float).reshape(-1))
         b = np.zeros(h.shape) if backoff is None else backoff
         for k, param in enumerate(self.backoff):
-            param.value = b[k]
+            param.save_value(np.asarray(b[k], dtype=float))
 
 
 _STATUS = {
@@ -285,9 +286,15 @@ class CompiledOSQP:
 
     def solve(self) -> str:
         P, q, A, lower, upper = self.problem_data()
+        finite = np.isfinite(q).all() and np.isfinite(A.data).all()
+        if not finite or np.isnan(lower).any() or np.isnan(upper).any():
+            for var in self.variables:
+                var.value = None
+            return "solver_error"  # never hand non-finite data to OSQP
         if self.solver is None:
-            self.solver = osqp.OSQP()
-            self.solver.setup(P, q, A, lower, upper, verbose=False, **self.settings)
+            solver = osqp.OSQP()
+            solver.setup(P, q, A, lower, upper, verbose=False, **self.settings)
+            self.solver = solver  # only once setup succeeded
         else:
             self.solver.update(q=q, l=lower, u=upper, Ax=A.data)
         res = self.solver.solve(raise_error=False)

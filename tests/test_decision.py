@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from planner.agents import AgentPrediction
-from planner.decision import DecisionMaker, momentum_gradient
+from planner.decision import DecisionMaker
 from planner.safety import SafetyParams, evaluate
 from planner.scenario import load_scenario
 from planner.simulation import RunOptions, Simulation, planner_config
+from tests.reference import momentum_gradient
 
 
 def _sim(name: str, formulation: str) -> Simulation:
