@@ -231,13 +231,21 @@ class DecisionMaker:
         def blocks(jac: np.ndarray) -> np.ndarray:  # [J(q_1^0), …, J(q_{N−1}^0)], (m, (N−1) n)
             return np.concatenate(list(jac[1:]), axis=1)
 
-        p["a_pe"].value = ee.pos[0] + dt * ee.jac[0] @ qd0 - g.pos
-        p["B_pe"].value = blocks(ee.jac)
+        p["a_pe"].save_value(np.asarray(ee.pos[0] + dt * ee.jac[0] @ qd0 - g.pos, dtype=float))
+        p["B_pe"].save_value(np.asarray(blocks(ee.jac), dtype=float))
         if "a_pn" in p:
-            p["a_pn"].value = ee.normal_pt[0] + dt * ee.jac_n[0] @ qd0 - (g.pos + g.normal)
-            p["a_ps"].value = ee.sliding_pt[0] + dt * ee.jac_s[0] @ qd0 - (g.pos + g.sliding)
-            p["B_pn"].value = blocks(ee.jac_n)
-            p["B_ps"].value = blocks(ee.jac_s)
+            p["a_pn"].save_value(
+                np.asarray(
+                    ee.normal_pt[0] + dt * ee.jac_n[0] @ qd0 - (g.pos + g.normal), dtype=float
+                )
+            )
+            p["a_ps"].save_value(
+                np.asarray(
+                    ee.sliding_pt[0] + dt * ee.jac_s[0] @ qd0 - (g.pos + g.sliding), dtype=float
+                )
+            )
+            p["B_pn"].save_value(np.asarray(blocks(ee.jac_n), dtype=float))
+            p["B_ps"].save_value(np.asarray(blocks(ee.jac_s), dtype=float))
 
     def _safety_rows(
         self, z_lin: np.ndarray, pred: AgentPrediction
@@ -407,12 +415,20 @@ class DecisionMaker:
             n_rows = self._fill_safety(c, grad, bound, z_lin)  # may grow (rebuild) the QPS block
             self._objective_params(z0, z_lin)
             p = self.qp.params
-            p["z0"].value = z0
-            p["u_prev"].value = u_prev
+            p["z0"].save_value(np.asarray(z0, dtype=float))
+            p["u_prev"].save_value(np.asarray(u_prev, dtype=float))
             # State bounds pulled in by BOUND_INSET so that solver tolerance never lands a plan
             # outside the robot's limits (a candidate must satisfy them exactly, see _candidate).
-            p["z_lo"].value = np.maximum(self.z_lo + BOUND_INSET, z_lin - eps * self._trust)
-            p["z_hi"].value = np.minimum(self.z_hi - BOUND_INSET, z_lin + eps * self._trust)
+            p["z_lo"].save_value(
+                np.asarray(
+                    np.maximum(self.z_lo + BOUND_INSET, z_lin - eps * self._trust), dtype=float
+                )
+            )
+            p["z_hi"].save_value(
+                np.asarray(
+                    np.minimum(self.z_hi - BOUND_INSET, z_lin + eps * self._trust), dtype=float
+                )
+            )
             t1 = time.perf_counter()
             status = self.qp.solve()
             t2 = time.perf_counter()
@@ -506,11 +522,11 @@ class DecisionMaker:
         if self._soft is None or self._soft.capacity != self.qp.capacity:
             self._soft = self._build_soft(self.qp.capacity)
         for key, param in self.qp.params.items():
-            self._soft.params[key].value = param.value
+            self._soft.params[key].save_value(np.asarray(param.value, dtype=float))
         for mine, theirs in zip(
             self._soft.G + self._soft.backoff, self.qp.G + self.qp.backoff, strict=True
         ):
-            mine.value = theirs.value
+            mine.save_value(np.asarray(theirs.value, dtype=float))
         self._soft.solve()
         if self._soft.u.value is None:
             return None
