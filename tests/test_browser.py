@@ -59,6 +59,7 @@ def test_demo_in_a_real_browser() -> None:
         raise
     from app.server import DemoApp
 
+    expect.set_options(timeout=25_000)  # a loaded 2-core CI machine renders slowly
     app = DemoApp("two_link_hrc", host="127.0.0.1", port=0, paced=True)
     try:
         with sync_playwright() as pw:  # the run starts paused, at t = 0
