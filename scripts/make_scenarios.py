@@ -224,7 +224,7 @@ def two_link_rrc() -> str:
         "two_link",
         Tc=1,
         N=16,
-        max_steps=600,
+        max_steps=800,
     )
     text += params_block(**PARAMS_TWO_LINK, table="Table 5.1 (two-link planar robot)")
     block, _ = pose_block("start", robot, np.array([0.4, 0.3]), np.array([0.3, 0.8]), comment="S")
@@ -327,7 +327,7 @@ def itri_hrc() -> str:
         "itri_7dof",
         Tc=3,
         N=12,
-        max_steps=600,
+        max_steps=800,
     )
     text += params_block(**PARAMS_ITRI, table="Table 5.3 (ITRI seven-DOF robot)")
     n, s = ITRI_START_AXES
@@ -399,7 +399,7 @@ def itri_rrc() -> str:
         "itri_7dof",
         Tc=1,
         N=12,
-        max_steps=600,
+        max_steps=800,
     )
     text += params_block(**PARAMS_ITRI, table="Table 5.3 (ITRI seven-DOF robot)")
     n, s = ITRI_START_AXES
