@@ -39,6 +39,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         help="agent prediction: ca = constant acceleration (default), cv2 = constant velocity "
         "from a lag-free difference, cv = the dissertation's (4.1)",
     )
+    from app.noise_cli import add_noise_arguments
+
+    add_noise_arguments(p)
     p.set_defaults(func=cmd_run)
 
 
@@ -47,7 +50,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from app.report import log_document, write_run
     from planner.scenario import load_scenario
-    from planner.simulation import RunOptions, Simulation, summarize
+    from planner.simulation import RunOptions, summarize
 
     scenario = load_scenario(args.scenario)
     options = RunOptions(
@@ -56,11 +59,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         stop_at_goal=args.steps is None,
         estimator=args.estimator,
     )
-    sim = Simulation(scenario, options)
+    from app.noise_cli import make_simulation, noise_settings
+
+    noise = noise_settings(args, scenario)  # None without --noise / --noise-sigma
+    sim = make_simulation(scenario, options, noise)
     total = args.steps or scenario.max_steps
     with tqdm(total=total, desc=f"{scenario.name} {args.formulation}", unit="step") as bar:
         sim.run(total, progress=lambda _k: bar.update(1))
-    doc = log_document(sim)
+    doc = log_document(sim, noise=noise)
     out = (
         args.out
         or Path("runs") / f"{scenario.name}_{args.formulation}_c{sim.config.safety.candidate}"
@@ -117,8 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_serve(sub)
     from app import bench
+    from app.noise_cli import register_sweep
 
     bench.register(sub)
+    register_sweep(sub)
     return parser
 
 
