@@ -14,7 +14,8 @@ Sensor model
 
 Noise handling (``mode``)
     ``none``
-        the raw constant-velocity estimate (4.1)–(4.5) of :mod:`planner.agents`.
+        the raw constant-velocity estimate (4.1)–(4.5) of :mod:`planner.agents` (``cv``, as in
+        Chapter 6, whatever :attr:`RunOptions.estimator` says).
     ``kf``
         a kinematic Kalman filter (6.1) per agent-centre coordinate (per master joint in
         robot–robot scenarios), see :class:`KinematicKalmanFilter`: its posterior position and
@@ -24,7 +25,17 @@ Noise handling (``mode``)
         the chance constraints (6.5)–(6.6) with candidate 2 (3.16), made deterministic as
         (6.32) and (6.44) and passed to the decision-making block through
         :attr:`AgentPrediction.chance_matrices` and :attr:`AgentPrediction.momentum_margin`
-        (section 6.3), see :func:`chance_prediction`.
+        (section 6.3), see :func:`chance_prediction`; the mean prediction is the raw (4.1)/(6.3)
+        one and Σ is derived from σ as below.
+    ``kf_chance`` (an extension, not in the dissertation)
+        both approaches together: the Kalman filter's estimate as the mean and its own
+        predicted covariances (:meth:`KinematicKalmanFilter.predicted_variances`) in place of
+        k Δt² Σ and Σ in the chance constraints, the DSI one with the rigid-agent inflation of
+        :func:`inflated_matrices` (conservative where (6.31) is not, see below).
+
+    In the chance modes the candidate is forced to 2 and the QP/QPS decision maker is a
+    :class:`ChanceDecisionMaker`, whose nonlinear rows (QPS selection, verification) include
+    the momentum margin that the linearised rows already carry.
 
 Velocity-noise covariance Σ of (6.2), derived from σ
     The constant-velocity estimate (4.1) from two measurements T_c steps apart,
@@ -32,7 +43,15 @@ Velocity-noise covariance Σ of (6.2), derived from σ
     the variance (σ² + σ²)/(T_c Δt)² since the two measurement noises are independent:
     Σ = s_v² I with s_v = √2 σ / (T_c Δt) (:func:`velocity_noise_std`). For a master robot
     the joint-velocity noise Σ_q̇ = s_v² I_n is propagated to the ellipsoid centres through the
-    master's centre Jacobians J_i (first order): Σ_i = J_i Σ_q̇ J_iᵀ.
+    master's centre Jacobians J_i (first order): Σ_i = J_i Σ_q̇ J_iᵀ at the predicted joints.
+
+Limitation of (6.31)–(6.32) (documented in docs/noise_sweep.md)
+    The inflated ellipsoid covers a Gaussian *point* spread over the agent (6.15)–(6.19): with
+    centre covariance C its radius in a direction n grows from r = √(nᵀP⁻¹n) to √(r² + ρ nᵀCn),
+    i.e. by about ρ nᵀCn/(2r) ≪ √(nᵀCn) when the agent is large against the noise. For a rigid
+    agent ellipsoid whose centre is uncertain this is not conservative; the guarantee
+    P(SI ≤ S_a) ≥ 1 − α holds for the thesis's point model (tested), not for rigid agents.
+    ``kf_chance`` uses the rigid-agent inflation instead (tested against sampled centres).
 
 Kalman filter covariances (:func:`kalman_for`)
     R = σ² I (the sensor model above). Q: the piecewise-constant white-acceleration model, i.e.
@@ -293,32 +312,57 @@ def chi2_quantile(p: float, m: int) -> float:
 
 
 def inflated_matrices(
-    P: np.ndarray, position_cov: np.ndarray, alpha: float, p_d: float | None = None
+    P: np.ndarray,
+    position_cov: np.ndarray,
+    alpha: float,
+    p_d: float | None = None,
+    *,
+    model: str = "point",
 ) -> np.ndarray:
-    """World matrices of the inflated agent ellipsoids E_ji(k) of (6.31), (..., m, m).
+    """World matrices of the inflated agent ellipsoids of the DSI chance constraint, (..., m, m).
 
-    The agent ellipsoid is read as a Gaussian point r_i ~ N(x_oi, (ρ_s P_i)⁻¹) (6.15) with
-    ρ_s = F⁻¹_χ²_m(p_d) (6.16); adding the centre's uncertainty C (6.4) gives
-    Σ_ik = C + (ρ_s P_i)⁻¹ (6.18b), and the (1 − α) confidence ellipsoid of that point has the
-    matrix (ρ_ᾱ Σ_ik)⁻¹ (6.30)–(6.31). In world coordinates this is the ellipsoid the link must
-    keep d² ≥ k_dsi/S_a from (6.32)–(6.33): the ellipsoid coordinate maps it by
-    y = Λ⁻¹ Rᵀ (x − x_c) exactly as it maps agents (Q = R diag(λ⁻²) Rᵀ, (6.24)–(6.26)), so the
-    distance of (3.6) to it is d²_ji(k),ell.
+    ``model="point"`` (the dissertation, (6.15)–(6.31)): the agent ellipsoid is read as a
+    Gaussian point r_i ~ N(x_oi, (ρ_s P_i)⁻¹) (6.15) with ρ_s = F⁻¹_χ²_m(p_d) (6.16); adding the
+    centre's uncertainty C (6.4) gives Σ_ik = C + (ρ_s P_i)⁻¹ (6.18b), and the (1 − α)
+    confidence ellipsoid E_ji(k) of that point has the matrix (ρ_ᾱ Σ_ik)⁻¹ (6.30)–(6.31). In
+    world coordinates this is the ellipsoid the link must keep d² ≥ k_dsi/S_a from
+    (6.32)–(6.33): the ellipsoid coordinate maps it by y = Λ⁻¹ Rᵀ (x − x_c) exactly as it maps
+    agents (Q = R diag(λ⁻²) Rᵀ, (6.24)–(6.26)), so the distance of (3.6) to it is
+    d²_ji(k),ell. With the default p_d = 1 − α, ρ_s = ρ_ᾱ = ρ and the matrix is (ρ C + P_i⁻¹)⁻¹:
+    C = 0 (σ = 0) gives back P_i exactly.
 
-    With the default p_d = 1 − α, ρ_s = ρ_ᾱ = ρ and the matrix is (ρ C + P_i⁻¹)⁻¹: C = 0 (σ = 0)
-    gives back P_i exactly.
+    ``model="rigid"`` (an extension): the agent is the rigid ellipsoid P_i whose centre is
+    N(x_oi, C). If the Minkowski sum of the agent and the centre's confidence ellipsoid
+    {e | eᵀ C⁻¹ e ≤ z²}, z = Φ⁻¹(1 − α), keeps out of the DSI region, every failing centre lies
+    beyond a hyperplane at Mahalanobis distance ≥ z, so P(fail) ≤ α. The sum is covered by the
+    ellipsoid with shape (1 + 1/β) P_i⁻¹ + (1 + β) z² C, β = √(tr(P_i⁻¹)/tr(z² C)) (minimum
+    trace; exact for spheres: radius r + z s); its matrix is returned (P_i where C = 0).
 
     Args:
         P: agent matrices P_i (..., m, m).
         position_cov: C, the centre covariance (..., m, m) (broadcast against P).
         alpha: α of (6.5).
-        p_d: the probability of (6.15)–(6.16); default 1 − α.
+        p_d: the probability of (6.15)–(6.16) (point model); default 1 − α.
+        model: ``"point"`` or ``"rigid"``.
     """
+    P = np.asarray(P, dtype=float)
+    C = np.asarray(position_cov, dtype=float)
     m = P.shape[-1]
-    rho_a = chi2_quantile(1.0 - alpha, m)
-    rho_s = rho_a if p_d is None else chi2_quantile(p_d, m)
-    sigma_ik = position_cov + np.linalg.inv(rho_s * P)  # (6.18b)
-    out = np.linalg.inv(rho_a * sigma_ik)  # (6.31)
+    if model == "rigid":
+        shape = np.linalg.inv(P)
+        B = norm.ppf(1.0 - alpha) ** 2 * C
+        tr_a = np.trace(shape, axis1=-2, axis2=-1)[..., None, None]
+        tr_b = np.trace(B, axis1=-2, axis2=-1)[..., None, None]
+        noisy = tr_b > 0
+        beta = np.sqrt(tr_a / np.where(noisy, tr_b, 1.0))
+        out = np.linalg.inv(np.where(noisy, (1 + 1 / beta) * shape + (1 + beta) * B, shape))
+    elif model == "point":
+        rho_a = chi2_quantile(1.0 - alpha, m)
+        rho_s = rho_a if p_d is None else chi2_quantile(p_d, m)
+        sigma_ik = C + np.linalg.inv(rho_s * P)  # (6.18b)
+        out = np.linalg.inv(rho_a * sigma_ik)  # (6.31)
+    else:
+        raise ValueError(f"inflation model must be 'point' or 'rigid', got {model!r}")
     return 0.5 * (out + np.swapaxes(out, -1, -2))
 
 
@@ -328,6 +372,8 @@ def chance_prediction(
     dt: float,
     alpha: float,
     position_cov: np.ndarray | None = None,
+    *,
+    inflation: str = "point",
 ) -> AgentPrediction:
     """The prediction with the deterministic forms of the chance constraints (6.6).
 
@@ -335,7 +381,7 @@ def chance_prediction(
     velocity-noise covariance. Then
 
     * DSI (6.6a) → (6.32): ``chance_matrices`` = :func:`inflated_matrices` of P_i(k) with
-      C = k Δt² Σ_i (or the given ``position_cov``);
+      C = k Δt² Σ_i (or the given ``position_cov``) and the ``inflation`` model;
     * MSI (6.6b) → (6.44): p_ji ≤ c_msi − Φ⁻¹(1 − α) σ_pji with σ²_pji = x_uᵀ Σ_i x_u (6.39b);
       x_u (6.36) depends on the plan, so ``momentum_margin`` uses the bound
       σ_pji ≤ √λ_max(Σ_i) (exact for an isotropic Σ_i = s_v² I, conservative otherwise). It is
@@ -348,6 +394,7 @@ def chance_prediction(
         alpha: α of (6.5).
         position_cov: centre covariance C at each step, broadcastable to (N, N_o, m, m);
             default k Δt² Σ_i (6.4).
+        inflation: ``"point"`` (the dissertation) or ``"rigid"``, see :func:`inflated_matrices`.
     """
     if not 0.0 < alpha < 1.0:
         raise ValueError(f"alpha must be within (0, 1), got {alpha!r}")
@@ -358,7 +405,7 @@ def chance_prediction(
         cov = k * dt * dt * sig  # (6.4)
     else:
         cov = np.broadcast_to(np.asarray(position_cov, dtype=float), (N, n_o, m, m))
-    chance = inflated_matrices(pred.matrices, cov, alpha)
+    chance = inflated_matrices(pred.matrices, cov, alpha, model=inflation)
     lam_max = np.linalg.eigvalsh(0.5 * (sig + np.swapaxes(sig, -1, -2)))[..., -1]
     margin = norm.ppf(1.0 - alpha) * np.sqrt(np.maximum(lam_max, 0.0))  # (6.44)
     return dataclasses.replace(pred, chance_matrices=chance, momentum_margin=margin)
@@ -402,10 +449,19 @@ class ChanceEstimator:
         covariances: see :data:`Covariances`, evaluated right after ``base.predict``.
         dt: Δt.
         alpha: α of (6.5).
+        inflation: DSI inflation model of :func:`inflated_matrices`.
     """
 
-    def __init__(self, base: Any, covariances: Covariances, dt: float, alpha: float) -> None:
+    def __init__(
+        self,
+        base: Any,
+        covariances: Covariances,
+        dt: float,
+        alpha: float,
+        inflation: str = "point",
+    ) -> None:
         self.base, self.covariances, self.dt, self.alpha = base, covariances, dt, alpha
+        self.inflation = inflation
 
     def reset(self) -> None:
         self.base.reset()
@@ -413,7 +469,7 @@ class ChanceEstimator:
     def predict(self, *args: Any) -> AgentPrediction:
         pred = self.base.predict(*args)
         pos, vel = self.covariances(len(pred.centers))
-        return chance_prediction(pred, vel, self.dt, self.alpha, pos)
+        return chance_prediction(pred, vel, self.dt, self.alpha, pos, inflation=self.inflation)
 
 
 def make_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) -> Any:
@@ -435,7 +491,7 @@ def make_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) ->
                 return fk.through_jacobian(pos), fk.through_jacobian(vel)
             return pos[:, None, None, None] * eye, vel[:, None, None, None] * eye
 
-        return ChanceEstimator(est, kf_cov, dt, alpha)
+        return ChanceEstimator(est, kf_cov, dt, alpha, inflation="rigid")
     base: Any = JointSpaceEstimator(dt, Tc, fk) if fk else TaskSpaceEstimator(dt, Tc)
     if mode == "none":
         return base

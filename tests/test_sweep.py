@@ -1,0 +1,119 @@
+"""The noise options of ``run`` and the Monte-Carlo ``sweep`` on Dask (app/noise_cli, app/sweep)."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.noise_cli import (
+    NOISE_MODES,
+    add_noise_arguments,
+    make_simulation,
+    noise_settings,
+    register_sweep,
+)
+from app.sweep import aggregate, ground_truth_si, markdown_table, read_runs, run_one
+from planner.noise import MODES, NoisySimulation
+from planner.scenario import load_scenario
+from planner.simulation import RunOptions, Simulation
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ellipsafe")
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run")
+    run.add_argument("scenario")
+    add_noise_arguments(run)
+    register_sweep(sub)
+    return parser
+
+
+def test_modes_agree() -> None:
+    assert NOISE_MODES == MODES
+
+
+def test_noise_arguments_and_settings() -> None:
+    scenario = load_scenario("two_link_hrc")
+    p = _parser()
+    args = p.parse_args(["run", "two_link_hrc"])
+    assert noise_settings(args, scenario) is None
+    assert type(make_simulation(scenario, RunOptions(), None)) is Simulation
+    args = p.parse_args(["run", "x", "--noise", "kf", "--noise-sigma", "0.01", "--seed", "4"])
+    noise = noise_settings(args, scenario)
+    assert noise == {"mode": "kf", "sigma": 0.01, "seed": 4, "alpha": 0.05}
+    sim = make_simulation(scenario, RunOptions(), noise)
+    assert isinstance(sim, NoisySimulation) and sim.noise == noise
+    args = p.parse_args(["run", "x", "--noise-sigma", "0.02", "--alpha", "0.1"])
+    assert noise_settings(args, scenario)["mode"] == "none"
+    for bad in (["--noise", "kalman"], ["--noise-sigma", "-1"], ["--alpha", "1"], ["--seed", "x"]):
+        with pytest.raises(SystemExit):
+            p.parse_args(["run", "x", *bad])
+    with pytest.raises(SystemExit):
+        p.parse_args(["sweep", "x", "--seeds", "2", "--noise-sigma", "0.01", "--handling", "kf,x"])
+
+
+def test_ground_truth_si_matches_the_log() -> None:
+    scenario = load_scenario("two_link_hrc")
+    sim = NoisySimulation(scenario, RunOptions(), mode="none", sigma=0.01, seed=0)
+    sim.run(20)
+    np.testing.assert_allclose(ground_truth_si(sim), [s.si for s in sim.log.steps], rtol=1e-9)
+
+
+def test_run_one_reports_a_run_and_never_raises() -> None:
+    spec = {"scenario": "two_link_hrc", "handling": "kf", "sigma": 0.005, "seed": 1, "steps": 9}
+    row = run_one(spec)
+    assert row["error"] is None and row["n_steps"] == 9 and row["candidate"] == 1
+    assert row["violating_steps"] >= 0 and row["max_abs_jerk"] >= row["rms_jerk"] > 0
+    bad = run_one({**spec, "scenario": "no_such_scenario"})
+    assert bad["error"] and "no_such_scenario" in bad["error"]
+
+
+def test_aggregate_statistics() -> None:
+    rows = [
+        {"sigma": 0.01, "handling": "kf", "seed": s, "n_steps": 100, "violating_steps": v,
+         "reached_goal": g is not None, "steps_to_goal": g, "max_abs_jerk": j, "rms_jerk": j / 2,
+         "max_si": 1.0 + v / 10, "replan_ms_mean": 2.0, "fallbacks": 1, "error": None}
+        for s, (v, g, j) in enumerate([(0, 50, 10.0), (5, None, 30.0), (0, 70, 20.0)])
+    ]  # fmt: skip
+    rows.append({**rows[0], "error": "boom"})
+    (row,) = aggregate(rows)
+    assert row["runs"] == 3 and row["errors"] == 1
+    assert row["runs_with_violation"] == pytest.approx(1 / 3)
+    assert row["violating_steps"] == pytest.approx(5 / 300)
+    assert row["reached_goal"] == pytest.approx(2 / 3)
+    assert row["steps_to_goal_mean"] == 60 and row["steps_to_goal_p95"] == pytest.approx(69)
+    assert row["max_jerk_mean"] == 20 and row["max_jerk_max"] == 30
+    assert row["rms_jerk_mean"] == 10 and row["max_si_max"] == 1.5
+    md = markdown_table([row])
+    assert md.count("\n") == 3 and "| 0.01 | kf | 3 | 1 |" in md
+
+
+def test_two_seed_sweep_on_a_local_cluster(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "sweep"
+    args = _parser().parse_args(
+        ["sweep", "two_link_hrc", "--seeds", "2", "--noise-sigma", "0.005", "--handling",
+         "none,kf,chance", "--steps", "30", "--out", str(out), "--no-progress"]
+    )  # fmt: skip
+    t0 = time.perf_counter()
+    assert args.func(args) == 0
+    assert time.perf_counter() - t0 < 60
+    for name in ("runs.csv", "sweep.csv", "sweep.md", "sweep.png"):
+        assert (out / name).stat().st_size > 0
+    runs = read_runs(out / "runs.csv")
+    assert len(runs) == 6 and not any(r["error"] for r in runs)
+    assert {(r["handling"], int(r["seed"])) for r in runs} == {
+        (m, s) for m in ("none", "kf", "chance") for s in (0, 1)
+    }
+    assert all(int(r["n_steps"]) == 30 for r in runs)
+    assert {int(r["candidate"]) for r in runs if r["handling"] == "chance"} == {2}
+    with (out / "sweep.csv").open() as fh:
+        table = list(csv.DictReader(fh))
+    assert [r["handling"] for r in table] == ["none", "kf", "chance"]
+    md = (out / "sweep.md").read_text()
+    assert "ellipsafe sweep two_link_hrc --seeds 2" in md and "| chance |" in md
+    assert "→" in capsys.readouterr().out
