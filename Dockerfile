@@ -1,5 +1,6 @@
 # ellipsafe browser demo. Build: docker build -t ellipsafe .
-# Run:   docker run --rm -p 8080:8080 ellipsafe   then open http://localhost:8080
+# Run:   docker run --rm --init -p 8080:8080 ellipsafe   then open http://localhost:8080
+# (README.md, section Docker: the demo has no authentication; --init forwards docker stop)
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -7,7 +8,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     ELLIPSAFE_ROOT=/opt/ellipsafe
 
-RUN useradd --create-home --uid 10001 ellipsafe
+RUN groupadd --gid 10001 ellipsafe \
+    && useradd --create-home --uid 10001 --gid 10001 ellipsafe
 WORKDIR /opt/ellipsafe
 
 COPY pyproject.toml README.md ./
@@ -17,7 +19,8 @@ COPY robots ./robots
 COPY static_scenarios ./static_scenarios
 RUN pip install --no-cache-dir .
 
-USER ellipsafe
+# numeric, so that the host (and Kubernetes runAsNonRoot) can tell it is not root
+USER 10001:10001
 EXPOSE 8080
 HEALTHCHECK --interval=30s --timeout=5s --start-period=30s --retries=3 \
     CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080', timeout=4)"]

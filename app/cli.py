@@ -24,6 +24,14 @@ def _positive_int(text: str) -> int:
     return value
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse with one line on bad arguments (no usage dump), exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
 def _add_run(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run a scenario headless and write log.json / summary.json")
     p.add_argument("scenario", help="scenario name (static_scenarios/) or path to a .toml file")
@@ -52,6 +60,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from planner.scenario import load_scenario
     from planner.simulation import RunOptions, summarize
 
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise EllipsafeError(f"--out {args.out}: exists and is not a folder")
     scenario = load_scenario(args.scenario)
     options = RunOptions(
         formulation=args.formulation,
@@ -115,7 +125,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="ellipsafe",
         description="Online collision-free trajectory generation in ellipsoid coordinates.",
     )

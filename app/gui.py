@@ -241,8 +241,11 @@ class ControlPanel:
         number must not be overwritten while it is being typed.
         """
 
+        def same(a: Any, b: Any) -> bool:  # NaN is refused too, and NaN != NaN
+            return a == b or (isinstance(a, float) and isinstance(b, float) and a != a and b != b)
+
         def revert() -> None:
-            if handle.value == refused:
+            if same(handle.value, refused):
                 self.set_value(handle, self._accepted[key])
 
         if self.revert_delay_s <= 0:

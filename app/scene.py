@@ -422,6 +422,7 @@ class SceneView:
             if name in dragging or name not in frame.anchors:
                 continue  # the pointer owns it
             pos, rot = frame.anchors[name]
+            _repair_pose(handle)
             handle.position = lift(pos)
             handle.wxyz = wxyz(rot)
         if frame.plan_ee is not None:
@@ -442,3 +443,17 @@ class SceneView:
 def _node_name(group: str) -> str:
     """A scene-tree-safe name for a group ("left hand" -> "left_hand")."""
     return "".join(c if c.isalnum() else "_" for c in group)
+
+
+def _repair_pose(handle: Any) -> None:
+    """Reset a handle pose a browser sent with the wrong length.
+
+    viser 1.1 stores a transform-control update of any length (with only a warning); its pose
+    setters then fail on every later assignment. The stored vectors are put back to a valid
+    shape so the next assignment goes through.
+    """
+    impl = handle._impl
+    if np.shape(impl.position) != (3,):
+        impl.position = np.zeros(3)
+    if np.shape(impl.wxyz) != (4,):
+        impl.wxyz = np.array([1.0, 0.0, 0.0, 0.0])

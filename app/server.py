@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import signal
 import threading
 import time
 from collections import deque
@@ -362,10 +363,14 @@ class DemoApp:
         if name == self.scenario.name:
             return
         try:
+            if name not in list_scenarios():  # a browser may only pick a shipped scenario
+                raise ValueError(f"unknown scenario {name!r}")
             loaded = load(name)
         except Exception:
             self.panel.set_value(self.panel.scenario, self.scenario.name)
             raise
+        with self._drag_lock:  # drags in flight belong to the old scenario's agents
+            self._drag_events = []
         with self.state_lock:
             self.loaded = loaded
             self._reset_counters()
@@ -582,8 +587,16 @@ def serve(scenario: str = DEFAULT_SCENARIO, *, host: str = "127.0.0.1", port: in
     app = DemoApp(scenario, host=host, port=port, paced=True)
     print(f"ellipsafe demo ({scenario}) at {app.url}  (Ctrl+C to stop)", flush=True)
     app.play()
+
+    def on_term(signum: int, _frame: Any) -> None:  # docker stop (PID 1) and kill: stop cleanly
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_term)
     try:
         while True:
             time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
     finally:
+        signal.signal(signal.SIGTERM, previous)
         app.stop()

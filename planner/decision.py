@@ -511,9 +511,7 @@ class DecisionMaker:
             z0, brake_inputs(z0[n:], self.robot.acc_limit, cfg.dt, cfg.N), pred
         )
         evade = self._evade(z0, pred)
-        # Braking is taken when it is safe; otherwise the evasive plan unless braking is clearly
-        # safer (a hysteresis, so that the two do not alternate from one replan to the next).
-        if evade is not None and worst_b > S_a + cfg.violation_tol and evade[2] < worst_b + 0.05:
+        if evade is not None and evade[2] < worst_b:
             return evade[0], evade[1], evade[2], "evade"
         return z_b, u_b, worst_b, "brake"
 

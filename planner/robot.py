@@ -250,12 +250,13 @@ def _number_list(path: Path, key: str, value: object, length: int | None = None)
     return arr
 
 
-def _check_chain(urdf_path: Path, chain: Chain) -> None:
-    """Joint limits and geometry of a parsed URDF: one SpecError naming the joint."""
-    if chain.n == 0:
-        raise SpecError(f"{urdf_path}: no revolute joint")
-    # The parser reads a missing <limit> or velocity="0" as "unbounded": a revolute joint must
-    # state its limits (URDF spec), so look at the XML itself.
+def _check_urdf_xml(urdf_path: Path) -> None:
+    """Well-formed XML, and a complete <limit> on every revolute joint.
+
+    Checked before :meth:`Chain.from_urdf` (whose parser logs its own errors to stderr and reads a
+    missing <limit> or velocity="0" as "unbounded"; the URDF spec requires both for revolute
+    joints).
+    """
     try:
         root = ElementTree.parse(urdf_path).getroot()
     except (ElementTree.ParseError, OSError) as exc:
@@ -280,6 +281,12 @@ def _check_chain(urdf_path: Path, chain: Chain) -> None:
             ) from None
         if not velocity > 0:
             raise SpecError(f"{urdf_path}: joint {name!r} limit: velocity must be positive")
+
+
+def _check_chain(urdf_path: Path, chain: Chain) -> None:
+    """Joint limits and geometry of a parsed URDF: one SpecError naming the joint."""
+    if chain.n == 0:
+        raise SpecError(f"{urdf_path}: no revolute joint")
     for j, name in enumerate(chain.joint_names):
         lo, hi, vel = chain.lower[j], chain.upper[j], chain.velocity[j]
         if not lo < hi:  # also NaN
@@ -333,6 +340,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
     urdf_path = path.parent / str(get("urdf", str))
     if not urdf_path.exists():
         raise SpecError(f"{path}: urdf: no such file {urdf_path}")
+    _check_urdf_xml(urdf_path)
     with np.errstate(invalid="ignore", divide="ignore"):  # a zero axis is reported below
         chain = Chain.from_urdf(urdf_path)
     _check_chain(urdf_path, chain)
@@ -365,6 +373,10 @@ def load_robot(name_or_path: str | Path) -> Robot:
         r = _number_list(path, pre + "radii", ell.get("radii"), task_dim)
         if np.any(r <= 0):
             raise SpecError(f"{path}: {pre}radii must be positive, got {r.tolist()}")
+        with np.errstate(over="ignore", divide="ignore"):
+            inv_l2 = 1.0 / r**2
+        if not np.all(np.isfinite(inv_l2) & (inv_l2 > 0)):
+            raise SpecError(f"{path}: {pre}radii out of range (1/r² must be finite and non-zero)")
         radii.append(r)
         mass = get("mass", (int, float), ell, pre)
         if not np.isfinite(mass) or mass <= 0:  # type: ignore[arg-type]

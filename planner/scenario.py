@@ -495,13 +495,17 @@ def _check_matrices(
         else motion.keyframes.times
     )
     for t in times:
-        snap = human.snapshot_at(float(t))
-        ok = np.all(np.isfinite(snap.matrices)) and np.all(np.isfinite(snap.centers))
-        if ok:
-            ok = bool(np.all(np.linalg.eigvalsh(snap.matrices) > 0))
-        if not ok:
+        with np.errstate(all="ignore"):  # extreme radii: reported below, not as warnings
+            snap = human.snapshot_at(float(t))
+        finite = np.isfinite(snap.matrices).all(axis=(1, 2)) & np.isfinite(snap.centers).all(1)
+        ok = finite.copy()
+        if finite.any():
+            ok[finite] = np.all(np.linalg.eigvalsh(snap.matrices[finite]) > 0, axis=-1)
+        if not ok.all():
+            k = int(np.flatnonzero(~ok)[0])
             raise reader.fail(
-                "agents.ellipsoids", f"agent matrices are not positive definite at t = {t:g} s"
+                f"agents.ellipsoids[{k}]",
+                f"agent matrix of {motion.names[k]} is not positive definite at t = {t:g} s",
             )
 
 
