@@ -120,8 +120,23 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from planner.scenario import load_scenario
 
     load_scenario(args.scenario)  # a bad name fails here, with one line
+    _check_bind(args.host, args.port)  # viser would retry other ports forever
     serve(args.scenario, host=args.host, port=args.port)
     return 0
+
+
+def _check_bind(host: str, port: int) -> None:
+    """Fail with one line when the address cannot be listened on."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        family, kind, proto, _, address = infos[0]
+        with socket.socket(family, kind, proto) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            probe.bind(address)
+    except OSError as exc:
+        raise EllipsafeError(f"--host {host} --port {port}: cannot listen there ({exc})") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
