@@ -583,20 +583,22 @@ def status_markdown(s: dict[str, Any]) -> str:
 
 
 def serve(scenario: str = DEFAULT_SCENARIO, *, host: str = "127.0.0.1", port: int = 8080) -> None:
-    """Run the demo until interrupted (``ellipsafe serve``)."""
-    app = DemoApp(scenario, host=host, port=port, paced=True)
-    print(f"ellipsafe demo ({scenario}) at {app.url}  (Ctrl+C to stop)", flush=True)
-    app.play()
+    """Run the demo until interrupted (``ellipsafe serve``); SIGTERM stops it cleanly too."""
 
     def on_term(signum: int, _frame: Any) -> None:  # docker stop (PID 1) and kill: stop cleanly
         raise KeyboardInterrupt
 
-    previous = signal.signal(signal.SIGTERM, on_term)
+    previous = signal.signal(signal.SIGTERM, on_term)  # before anything can be reached
+    app: DemoApp | None = None
     try:
+        app = DemoApp(scenario, host=host, port=port, paced=True)
+        print(f"ellipsafe demo ({scenario}) at {app.url}  (Ctrl+C to stop)", flush=True)
+        app.play()
         while True:
             time.sleep(1.0)
     except KeyboardInterrupt:
         pass
     finally:
         signal.signal(signal.SIGTERM, previous)
-        app.stop()
+        if app is not None:
+            app.stop()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.stats import norm
@@ -296,6 +298,7 @@ def test_chance_true_rows_include_the_momentum_margin(two_link_hrc) -> None:
     n, N = sim.robot.n, sim.config.N
     z = np.concatenate([sim.z[:n] + rng.normal(0, 0.3, (N, n)), rng.normal(0, 1.0, (N, n))], 1)
     g = dec.true_rows(z, pred)
+    dec.config = dataclasses.replace(dec.config, backoff=0.0)  # the equivalence is without it
     c, _, bound = dec._safety_rows_values(z, pred)
     rows_b = slice(g.shape[1] // 2, None)
     S_a = sim.config.safety.S_a
