@@ -9,19 +9,10 @@ import argparse
 import sys
 from pathlib import Path
 
+from app.noise_cli import positive_int
 from planner.exceptions import EllipsafeError
 
 EXIT_USAGE = 2
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
 
 
 class _OneLineParser(argparse.ArgumentParser):
@@ -37,7 +28,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scenario", help="scenario name (static_scenarios/) or path to a .toml file")
     p.add_argument("--formulation", choices=("qp", "qps", "nlp"), default="qps")
     p.add_argument("--candidate", type=int, choices=(1, 2), default=None)
-    p.add_argument("--steps", type=_positive_int, default=None, help="run exactly this many steps")
+    p.add_argument("--steps", type=positive_int, default=None, help="run exactly this many steps")
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>)")
     p.add_argument("--plots", action="store_true", help="also write path/SI/jerk PNG figures")
     p.add_argument(

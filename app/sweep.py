@@ -44,6 +44,7 @@ from app.noise_cli import (
     DEFAULT_ALPHA,
     NOISE_MODES,
     nonnegative_float,
+    positive_int,
     probability,
 )
 
@@ -443,20 +444,10 @@ def _mode_list(text: str) -> list[str]:
     return list(dict.fromkeys(modes))
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
-
-
 def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``ellipsafe sweep``."""
     p.add_argument("scenario", help="scenario name (static_scenarios/) or path to a .toml file")
-    p.add_argument("--seeds", type=_positive_int, required=True, help="R: seeds 0..R-1")
+    p.add_argument("--seeds", type=positive_int, required=True, help="R: seeds 0..R-1")
     p.add_argument(
         "--noise-sigma",
         type=_sigma_list,
@@ -486,11 +477,11 @@ def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
         "--scheduler", default=None, metavar="ADDRESS", help="existing Dask scheduler address"
     )
     p.add_argument(
-        "--workers", type=_positive_int, default=2, help="LocalCluster worker processes (2)"
+        "--workers", type=positive_int, default=2, help="LocalCluster worker processes (2)"
     )
     p.add_argument(
         "--steps",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="run exactly N steps (default: until the goal or the scenario's max_steps)",
     )

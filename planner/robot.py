@@ -7,7 +7,6 @@ m = ``task_dim`` (2 for the planar robot, whose joint axes are parallel to world
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from xml.etree import ElementTree
@@ -17,6 +16,7 @@ import numpy as np
 from planner.exceptions import SpecError
 from planner.kinematics import Chain, jacobian_columns, skew
 from planner.paths import ROBOTS_DIR
+from planner.tomlio import read_toml
 
 
 @dataclass(frozen=True)
@@ -315,16 +315,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
         if not path.exists():
             known = ", ".join(sorted(p.stem for p in ROBOTS_DIR.glob("*.toml")))
             raise SpecError(f"unknown robot {str(name_or_path)!r}; known robots: {known}")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SpecError(f"{path}: no such robot spec") from None
-    except UnicodeDecodeError as exc:
-        raise SpecError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    except OSError as exc:
-        raise SpecError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(f"{path}: TOML syntax error: {exc}") from None
+    data = read_toml(path, "robot spec")
 
     def get(
         key: str, kind: type | tuple[type, ...], table: dict = data, prefix: str = ""

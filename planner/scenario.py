@@ -27,7 +27,6 @@ Every problem raises :class:`SpecError` with one sentence naming the file and th
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ import numpy as np
 from planner.exceptions import SpecError
 from planner.paths import SCENARIOS_DIR
 from planner.robot import Robot, load_robot
+from planner.tomlio import read_toml
 from planner.world import (
     SKELETON_DIMENSIONS,
     SKELETON_DOFS,
@@ -526,16 +526,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
                 f"unknown scenario {str(name_or_path)!r}; known scenarios: "
                 f"{', '.join(list_scenarios())}"
             )
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SpecError(f"{path}: no such scenario file") from None
-    except UnicodeDecodeError as exc:
-        raise SpecError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    except OSError as exc:
-        raise SpecError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(f"{path}: TOML syntax error: {exc}") from None
+    data = read_toml(path, "scenario file")
     reader = _Reader(path)
     reader.check_keys(
         data,
