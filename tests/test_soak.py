@@ -40,9 +40,11 @@ def test_one_minute_of_a_busy_visitor() -> None:
     assert not report.errors, report.errors[:10]
     assert [s.scenario for s in report.segments] == [*soak.CYCLE, *soak.CYCLE]
     for s in report.segments:
-        assert s.steps > 20, s  # every scenario ran (and planned)
+        # every scenario ran and planned (how far depends on the machine's load: speed is
+        # measured by the soak script and the bench, not asserted here)
+        assert s.steps >= 2 * s.Tc and s.replans >= 2, s
         assert s.cadence_ok, s  # one replan every T_c steps, none lost or extra
-    assert report.replans > 100  # (a loaded machine runs slower than real time)
+    assert report.replans >= 2 * len(report.segments)
     assert sum(report.actions.values()) > 40 and report.actions.get("drag", 0) > 10
     assert report.client_messages > 100  # the viewer was served all along
     assert len(report.rss_mb) == 4  # start, after each of the two cycles, end
