@@ -108,6 +108,7 @@ class DemoApp:
         self._threads: list[threading.Thread] = []
         self._drag_lock = threading.Lock()
         self._drag_events: list[tuple[str, str, np.ndarray, np.ndarray]] = []
+        self._scenario_epoch = 0  # counts scenario loads; a drag event belongs to one of them
         self.loaded = load(scenario)
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
         self.server.scene.set_up_direction("+z")
@@ -372,6 +373,7 @@ class DemoApp:
         with self._drag_lock:  # drags in flight belong to the old scenario's agents
             self._drag_events = []
         with self.state_lock:
+            self._scenario_epoch += 1  # events already taken from the queue are now stale
             self.loaded = loaded
             self._reset_counters()
             with self.view_lock, self.server.atomic():
@@ -405,9 +407,12 @@ class DemoApp:
         """Hand the queued drag events to the agents (under the state lock)."""
         with self._drag_lock:
             events, self._drag_events = self._drag_events, []
+            epoch = self._scenario_epoch
         if not events:
             return
         with self.state_lock:
+            if epoch != self._scenario_epoch:
+                return  # a scenario switch came between taking and applying: old agents' drags
             m = self.agents.task_dim
             for group, phase, position, wxyz in events:
                 try:
