@@ -116,6 +116,28 @@ def rollout(z0: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     return z
 
 
+def saturate_velocity(
+    z0: np.ndarray, u: np.ndarray, dt: float, qd_limit: np.ndarray, acc_limit: np.ndarray
+) -> np.ndarray:
+    """Inputs u (N, n) changed as little as possible so that every q̇_(k+1) = q̇_(k) + Δt u_(k)
+    stays within ±qd_limit (and u within ±acc_limit).
+
+    A QP solution that rides a velocity limit (a robot fleeing at full speed) overshoots it by
+    the solver's tolerance; without this the exact rollout would leave the bounds and the whole
+    plan be thrown away. Where the limit cannot be kept within the acceleration bounds the
+    velocity stays outside and the caller rejects the plan.
+    """
+    n = u.shape[-1]
+    out = np.clip(u, -acc_limit, acc_limit)
+    qd = np.array(z0[n:], dtype=float)
+    for k in range(len(out)):  # N ≤ 16 steps, each depending on the last
+        lo = np.clip((-qd_limit - qd) / dt, -acc_limit, acc_limit)  # lo ≤ hi always
+        hi = np.clip((qd_limit - qd) / dt, -acc_limit, acc_limit)
+        out[k] = np.clip(out[k], lo, hi)
+        qd = qd + dt * out[k]
+    return out
+
+
 def brake_inputs(qd: np.ndarray, acc_limit: np.ndarray, dt: float, N: int) -> np.ndarray:
     """Largest deceleration the limits allow, ending exactly at rest, (N, n)."""
     u = np.zeros((N, len(qd)))
@@ -126,7 +148,9 @@ def brake_inputs(qd: np.ndarray, acc_limit: np.ndarray, dt: float, N: int) -> np
     return u
 
 
-BOUND_INSET = 1e-5  # rad, rad/s
+# rad, rad/s: the QP's state bounds lie this far inside the limits, so that OSQP's tolerance
+# (measured up to ~3e-5 rad on plans that ride a joint limit) never carries a plan outside them
+BOUND_INSET = 1e-3
 ROW_NORM_FLOOR = 1e-9
 SOFT_PENALTY = 1e4  # exact L1 penalty of the evasive soft QP
 C_MSI_MIN = 1e-3  # m/s: floor of c_msi in the derivative of its square root
@@ -481,11 +505,14 @@ class DecisionMaker:
     def _candidate(
         self, z0: np.ndarray, u: np.ndarray, pred: AgentPrediction
     ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-        """Exact states of inputs u (clipped to their bounds), the worst true SI row and g.
+        """Exact states of inputs u (kept within the acceleration and velocity limits by
+        :func:`saturate_velocity`), the worst true SI row and g.
 
         A plan leaving the state bounds counts as infinitely unsafe.
         """
-        u = np.clip(u, -self.robot.acc_limit, self.robot.acc_limit)
+        r = self.robot
+        qd_limit = r.qd_limit - BOUND_INSET  # the limits the QP itself was given
+        u = saturate_velocity(z0, u, self.config.dt, qd_limit, r.acc_limit)
         z = rollout(z0, u, self.config.dt)  # exact states of the inputs (no solver tolerance)
         g = self.true_rows(z, pred)
         inside = np.all((z >= self.z_lo) & (z <= self.z_hi)) and np.all(np.isfinite(g))

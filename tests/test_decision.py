@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from planner.agents import AgentPrediction
-from planner.decision import DecisionMaker
+from planner.decision import BOUND_INSET, DecisionMaker, rollout, saturate_velocity
 from planner.safety import SafetyParams, evaluate
 from planner.scenario import load_scenario
 from planner.simulation import RunOptions, Simulation, planner_config
@@ -159,3 +159,45 @@ def test_unavoidable_violation_brakes_within_limits() -> None:
     fallbacks = {r["fallback"] for r in sim.log.replans[-10:]}
     assert fallbacks & {"brake", "evade", "kept_previous"}
     assert speeds[-1] <= speeds[0] + 1e-9  # it slows down instead of pressing on
+
+
+def test_saturate_velocity_keeps_limits_and_changes_only_what_it_must() -> None:
+    rng = np.random.default_rng(3)
+    n, N, dt = 3, 12, 0.01
+    qd_limit, acc_limit = np.array([1.0, 0.5, 2.0]), np.array([60.0, 30.0, 24.0])
+    for _ in range(200):
+        z0 = np.concatenate([np.zeros(n), rng.uniform(-1.0, 1.0, n) * qd_limit])
+        u = rng.normal(0.0, 40.0, (N, n))
+        out = saturate_velocity(z0, u, dt, qd_limit, acc_limit)
+        assert np.all(np.abs(out) <= acc_limit + 1e-12)
+        # brute force: integrate step by step, compare with the clipped reference
+        qd = z0[n:].copy()
+        for k in range(N):
+            ref = np.clip(u[k], -acc_limit, acc_limit)
+            lo = np.clip((-qd_limit - qd) / dt, -acc_limit, acc_limit)
+            hi = np.clip((qd_limit - qd) / dt, -acc_limit, acc_limit)
+            inside = (ref >= lo) & (ref <= hi)
+            assert np.allclose(out[k][inside], ref[inside])  # untouched where allowed
+            qd = qd + dt * out[k]
+            assert np.all(np.abs(qd) <= qd_limit + 1e-12)
+    # a start beyond the limit (cannot happen in a run) comes back to it as fast as allowed
+    z0 = np.concatenate([np.zeros(n), 3.0 * qd_limit])
+    out = saturate_velocity(z0, np.zeros((N, n)), dt, qd_limit, acc_limit)
+    qd1 = z0[n:] + dt * out[0]
+    assert np.allclose(qd1, np.maximum(qd_limit, z0[n:] - dt * acc_limit))
+
+
+def test_a_plan_riding_a_joint_limit_is_not_thrown_away() -> None:
+    """Inputs that push q̇ a hair past its limit are saturated, not rejected (regression: a robot
+    fleeing a master robot at full speed braked into it when its plans were rejected)."""
+    sim = _sim("itri_rrc", "qp")
+    sim.step()
+    dm = sim.decision
+    n, dt = sim.robot.n, sim.config.dt
+    z0 = np.concatenate([sim.z[:n], sim.robot.qd_limit - 2 * BOUND_INSET])
+    u = np.full((sim.config.N, n), 1e-1)  # drives every joint 1e-3 rad/s past its limit
+    z, u_ok, worst, _ = dm._candidate(z0, u, sim.prediction)
+    assert np.isfinite(worst)
+    assert np.all(z[:, n:] <= sim.robot.qd_limit)
+    assert np.all(u_ok <= u + 1e-15)
+    assert np.any(rollout(z0, u, dt)[:, n:] > sim.robot.qd_limit)  # u itself overshoots
