@@ -141,6 +141,8 @@ class BenchConfig:
             them); it is taken from that scenario's QP run (the scenario must be in the grid
             with ``qp``, otherwise a short extra run provides it).
         quick: label only (shown in the report).
+        realtime: also run every QP/QPS case with the real-time deadline T_c·Δt per replan
+            (``RunOptions(realtime=True)``, rows "QP rt" / "QPS rt").
     """
 
     scenarios: tuple[str, ...] = SCENARIOS
@@ -151,6 +153,7 @@ class BenchConfig:
     reps: int = 200
     micro_scenario: str | None = MICRO_SCENARIO
     quick: bool = False
+    realtime: bool = True
 
     @classmethod
     def quick_mode(cls) -> BenchConfig:
@@ -239,6 +242,9 @@ class CaseResult:
     fallbacks: int
     errors: int
     max_si: float
+    realtime: bool = False
+    deadline_hits: int = 0
+    S_a: float = 1.0
     thesis: ThesisRow | None = None
     capture: Capture | None = field(default=None, repr=False)
 
@@ -283,6 +289,7 @@ def run_case(
     time_budget_s: float | None = None,
     capture: bool = False,
     progress: Callable[[str], None] | None = None,
+    realtime: bool = False,
 ) -> CaseResult:
     """Run one scenario with one formulation and measure it (see the module docstring).
 
@@ -295,12 +302,13 @@ def run_case(
         time_budget_s: stop once the replans took this long in total.
         capture: keep the replan whose plan came closest to S_a (QP/QPS) as a :class:`Capture`.
         progress: called with a short status line now and then.
+        realtime: each replan ends within T_c·Δt (``RunOptions.realtime``).
     """
     from planner.scenario import load_scenario
     from planner.simulation import RunOptions, Simulation
 
     scenario = load_scenario(name)
-    sim = Simulation(scenario, RunOptions(formulation=formulation))
+    sim = Simulation(scenario, RunOptions(formulation=formulation, realtime=realtime))
     total = max_steps or scenario.max_steps
     osqp_per_replan: list[float] = []
     iters_per_replan: list[int] = []
@@ -403,6 +411,9 @@ def _result(
         fallbacks=int(sum(r["fallback"] is not None for r in replans)),
         errors=int(sum(str(r["status"]).startswith("error") for r in replans)),
         max_si=float(max((s.si for s in log.steps), default=0.0)),
+        realtime=bool(sim.options.realtime),
+        deadline_hits=int(sum(bool(r.get("deadline_hit")) for r in replans)),
+        S_a=float(sim.config.safety.S_a),
         thesis=DISSERTATION.get(scenario.name, {}).get(formulation),
         capture=capture,
     )
@@ -591,6 +602,13 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] | None = None
             say(f"{name} {form}: {case.coverage}, mean {case.mean_ms:.2f} ms")
             cases.append(case)
             capture = case.capture or capture
+            if config.realtime and not nlp:
+                say(f"{name} {form} real time ...")
+                case = run_case(
+                    name, form, max_steps=config.max_steps, progress=progress, realtime=True
+                )
+                say(f"{name} {form} rt: {case.coverage}, {case.deadline_hits} deadline hits")
+                cases.append(case)
     gradients = overhead = None
     if config.micro_scenario is not None:
         if capture is None:
@@ -642,6 +660,8 @@ CSV_COLUMNS = (
     "fallbacks",
     "errors",
     "max_si",
+    "realtime",
+    "deadline_hits",
     "thesis_variables",
     "thesis_equalities",
     "thesis_inequalities",
@@ -668,6 +688,8 @@ TABLE_COLUMNS = (
     "mean / floor",
     "first ms",
     "fallbacks",
+    "deadline hits",
+    "max SI",
     "coverage",
 )
 
@@ -714,7 +736,7 @@ def table_rows(report: BenchReport) -> list[list[str]]:
         out.append(
             [
                 c.scenario,
-                c.formulation.upper(),
+                c.formulation.upper() + (" rt" if c.realtime else ""),
                 _beside(str(c.n_variables), str(t.variables) if t else None),
                 _beside(str(c.n_equalities), str(t.equalities) if t else None),
                 _beside(ineq, t.inequalities if t else None),
@@ -733,6 +755,8 @@ def table_rows(report: BenchReport) -> list[list[str]]:
                 _num(c.floor_ratio),
                 _num(c.first_ms, 0),
                 f"{c.fallbacks}" + (f" ({c.errors} errors)" if c.errors else ""),
+                f"{c.deadline_hits}" if c.realtime else "–",
+                _num(c.max_si, 4),
                 c.coverage,
             ]
         )
@@ -747,7 +771,7 @@ def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 def targets(report: BenchReport) -> list[tuple[str, bool | None, str]]:
     """The issue's targets: (what, met? (None: not measured), the measured figure)."""
-    by = {(c.scenario, c.formulation): c for c in report.cases}
+    by = {(c.scenario, c.formulation): c for c in report.cases if not c.realtime}
     out: list[tuple[str, bool | None, str]] = []
     for form, limit in (("qp", 10.0), ("qps", 5.0)):
         c = by.get(("itri_hrc", form))
@@ -756,16 +780,21 @@ def targets(report: BenchReport) -> list[tuple[str, bool | None, str]]:
             out.append((what, None, "not run"))
         else:
             out.append((what, c.mean_ms <= limit, f"{c.mean_ms:.2f} ms"))
-    qp_cases = [c for c in report.cases if c.formulation != "nlp"]
-    if qp_cases:
-        over = [f"{c.scenario} {c.formulation.upper()}" for c in qp_cases if c.p99_budget > 1]
-        worst = max(qp_cases, key=lambda c: c.p99_budget)
+    qp_cases = [c for c in report.cases if c.formulation != "nlp" and not c.realtime]
+    rt_cases = [c for c in report.cases if c.realtime]
+    for group, label in ((qp_cases, ""), (rt_cases, " with the real-time deadline")):
+        if not group:
+            continue
+        over = [f"{c.scenario} {c.formulation.upper()}" for c in group if c.p99_budget > 1]
+        worst = max(group, key=lambda c: c.p99_budget)
+        unsafe = [f"{c.scenario} {c.formulation.upper()}" for c in group if c.max_si > c.S_a + 1e-3]
         out.append(
             (
-                "every QP/QPS p99 replan ≤ T_c·Δt",
+                f"every QP/QPS p99 replan ≤ T_c·Δt{label}",
                 not over,
                 f"worst {worst.scenario} {worst.formulation.upper()} {worst.p99_budget:.2f}×"
-                + (f"; over: {', '.join(over)}" if over else ""),
+                + (f"; over: {', '.join(over)}" if over else "")
+                + (f"; SI above S_a + 1e-3 in {', '.join(unsafe)}" if unsafe else ""),
             )
         )
         ratios = [(c.floor_ratio, c) for c in qp_cases if c.floor_ratio is not None]
@@ -808,7 +837,11 @@ def render_markdown(report: BenchReport) -> str:
         "T_c·Δt = the real-time budget (30 ms with a human, 10 ms with a master robot). "
         "*OSQP ms* / *OSQP iters* = time inside `osqp.OSQP.solve` and ADMM iterations per "
         "replan (all passes and fallbacks); "
-        "*floor* = mean linearize + OSQP ms; *mean / floor* = whole mean replan over it.",
+        "*floor* = mean linearize + OSQP ms; *mean / floor* = whole mean replan over it. "
+        "*rt* rows: the same run with the real-time deadline T_c·Δt per replan (what is left "
+        "of it bounds each OSQP solve; once it is spent no further verification pass or "
+        "evasive solve starts, the best verified plan or a fallback is taken); *deadline hits* "
+        "= replans that ran out of it. *max SI* = the largest ground-truth SI of the run.",
     ]
     g = report.gradients
     if g is not None:
@@ -889,6 +922,11 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         "--scenarios", nargs="+", choices=SCENARIOS, default=None, help="subset of scenarios"
     )
     p.add_argument("--formulations", nargs="+", choices=FORMULATIONS, default=None, help="subset")
+    p.add_argument(
+        "--no-realtime",
+        action="store_true",
+        help="skip the QP/QPS runs with the real-time deadline (rows 'rt')",
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -906,6 +944,8 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         changes["scenarios"] = tuple(args.scenarios)
     if args.formulations:
         changes["formulations"] = tuple(args.formulations)
+    if args.no_realtime:
+        changes["realtime"] = False
     return BenchConfig(**{**asdict(cfg), **changes})
 
 

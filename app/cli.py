@@ -38,6 +38,12 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         help="agent prediction: ca = constant acceleration (default), cv2 = constant velocity "
         "from a lag-free difference, cv = the dissertation's (4.1)",
     )
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="end every replan within T_c*dt, as a real controller must (results then depend "
+        "on this machine's speed); default: no deadline, repeatable",
+    )
     from app.noise_cli import add_noise_arguments
 
     add_noise_arguments(p)
@@ -59,6 +65,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         candidate=args.candidate,
         stop_at_goal=args.steps is None,
         estimator=args.estimator,
+        realtime=args.realtime,
     )
     from app.noise_cli import make_simulation, noise_settings
 

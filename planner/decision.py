@@ -60,6 +60,10 @@ class PlannerConfig:
             p|p| at p = 0 (a robot at rest would otherwise see no momentum constraint).
         max_passes: verification passes (solve, check the true SI, re-linearise).
         violation_tol: how far above S_a the true SI of an accepted plan may be.
+        deadline_s: real-time budget of one replan (T_c·Δt in the browser demo), or ``None``
+            (no limit: deterministic runs). Each solve gets what is left of it; once it is
+            spent no further pass starts and the evasive solve is skipped, so a late replan
+            ends with the best verified plan or a fallback instead of overrunning.
     """
 
     dt: float
@@ -74,6 +78,7 @@ class PlannerConfig:
     violation_tol: float = 1e-4
     rows: str = "scaled"
     backoff: float = 0.02
+    deadline_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,7 @@ class ReplanResult:
         time_s, linearize_s, solve_s: wall-clock time of the whole replan, of building the
             linearisation and of the solver calls.
         max_si: largest true SI of the returned plan against the prediction.
+        deadline_hit: the replan ran out of its real-time budget (``deadline_s``).
     """
 
     z: np.ndarray
@@ -102,6 +108,7 @@ class ReplanResult:
     linearize_s: float
     solve_s: float
     max_si: float
+    deadline_hit: bool = False
 
 
 def rollout(z0: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
@@ -151,6 +158,8 @@ def brake_inputs(qd: np.ndarray, acc_limit: np.ndarray, dt: float, N: int) -> np
 # rad, rad/s: the QP's state bounds lie this far inside the limits, so that OSQP's tolerance
 # (measured up to ~3e-5 rad on plans that ride a joint limit) never carries a plan outside them
 BOUND_INSET = 1e-3
+DEADLINE_RESERVE_S = 1e-3  # of a replan's deadline: kept for verification and the fallbacks
+MIN_SOLVE_S = 2e-4  # the shortest OSQP time limit a pass gets
 ROW_NORM_FLOOR = 1e-9
 SOFT_PENALTY = 1e4  # exact L1 penalty of the evasive soft QP
 C_MSI_MIN = 1e-3  # m/s: floor of c_msi in the derivative of its square root
@@ -430,8 +439,13 @@ class DecisionMaker:
         p = self.qp.params
         status, n_rows, passes = "not_solved", 0, 0
         best: tuple[np.ndarray, np.ndarray, float, np.ndarray] | None = None
+        deadline = None if cfg.deadline_s is None else t_start + cfg.deadline_s
+        late = False
         for passes in range(1, cfg.max_passes + 1):
             t0 = time.perf_counter()
+            if deadline is not None and passes > 1 and t0 >= deadline - DEADLINE_RESERVE_S:
+                late, passes = True, passes - 1
+                break
             c, grad, bound = self._safety_rows(z_lin, pred)
             if cfg.formulation == "qps" and passes == 1 and self.prev is None:
                 # first replan: select from the SI at the linearisation point
@@ -454,8 +468,12 @@ class DecisionMaker:
                 )
             )
             t1 = time.perf_counter()
-            status = self.qp.solve()
+            limit = None
+            if deadline is not None:
+                limit = max(deadline - DEADLINE_RESERVE_S - t1, MIN_SOLVE_S)
+            status = self.qp.solve(time_limit=limit)
             t2 = time.perf_counter()
+            late = late or (deadline is not None and t2 >= deadline - DEADLINE_RESERVE_S)
             lin_s += t1 - t0
             solve_s += t2 - t1
             if self.qp.u.value is None:
@@ -475,13 +493,20 @@ class DecisionMaker:
             self._margin = np.where(violated, self._margin + 1.5 * excess, self._margin)
             z_lin = z
             eps *= 0.5
+            if late:
+                break
         result_z: np.ndarray
         fallback = None
         if best is not None and best[2] <= S_a + cfg.violation_tol:
             result_z, result_u, max_si, g_result = best
         else:
             t0 = time.perf_counter()
-            result_z, result_u, max_si, fallback = self._fallback(z0, pred)
+            soft_limit = None
+            if deadline is not None:
+                soft_limit = max(deadline - DEADLINE_RESERVE_S - time.perf_counter(), MIN_SOLVE_S)
+            result_z, result_u, max_si, fallback = self._fallback(
+                z0, pred, evade=not late, time_limit=soft_limit
+            )
             solve_s += time.perf_counter() - t0
             status = f"{status}->{fallback}"
         if cfg.formulation == "qps":  # section 4.6: near-active rows of the plan handed on
@@ -500,6 +525,7 @@ class DecisionMaker:
             linearize_s=lin_s,
             solve_s=solve_s,
             max_si=max_si,
+            deadline_hit=late,
         )
 
     def _candidate(
@@ -520,11 +546,17 @@ class DecisionMaker:
         return z, u, worst, g
 
     def _fallback(
-        self, z0: np.ndarray, pred: AgentPrediction
+        self,
+        z0: np.ndarray,
+        pred: AgentPrediction,
+        *,
+        evade: bool = True,
+        time_limit: float | None = None,
     ) -> tuple[np.ndarray, np.ndarray, float, str]:
         """No verified plan: keep the previous plan if it is still safe; otherwise take the
         safer (by the predicted SI) of braking at the largest deceleration the limits allow
-        and the evasive plan of the soft-constrained QP (least violation of the same rows)."""
+        and the evasive plan of the soft-constrained QP (least violation of the same rows;
+        not tried when ``evade`` is False: the replan's time is up)."""
         cfg, n = self.config, self.robot.n
         S_a = cfg.safety.S_a
         if self.prev is not None:
@@ -537,15 +569,16 @@ class DecisionMaker:
         z_b, u_b, worst_b, _ = self._candidate(
             z0, brake_inputs(z0[n:], self.robot.acc_limit, cfg.dt, cfg.N), pred
         )
-        evade = self._evade(z0, pred)
-        if evade is not None and evade[2] < worst_b:
-            return evade[0], evade[1], evade[2], "evade"
+        soft = self._evade(z0, pred, time_limit) if evade else None
+        if soft is not None and soft[2] < worst_b:
+            return soft[0], soft[1], soft[2], "evade"
         return z_b, u_b, worst_b, "brake"
 
     def _evade(
-        self, z0: np.ndarray, pred: AgentPrediction
+        self, z0: np.ndarray, pred: AgentPrediction, time_limit: float | None = None
     ) -> tuple[np.ndarray, np.ndarray, float] | None:
-        """Solve the soft-constrained twin of the last QP (same parameter values)."""
+        """Solve the soft-constrained twin of the last QP (same parameter values), within
+        ``time_limit`` seconds if given."""
         if self._soft is None or self._soft.capacity != self.qp.capacity:
             self._soft = self._build_soft(self.qp.capacity)
         for key, param in self.qp.params.items():
@@ -554,7 +587,7 @@ class DecisionMaker:
             self._soft.G + self._soft.backoff, self.qp.G + self.qp.backoff, strict=True
         ):
             mine.save_value(np.asarray(theirs.value, dtype=float))
-        self._soft.solve()
+        self._soft.solve(time_limit=time_limit)
         if self._soft.u.value is None:
             return None
         z, u, worst, _ = self._candidate(z0, np.asarray(self._soft.u.value), pred)

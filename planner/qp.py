@@ -25,11 +25,14 @@ RELAX_PENALTY = 1e3  # price of giving up a whole step's back-off
 RELAX_SCALE = float(np.sqrt(RELAX_PENALTY))  # the solver's variable is RELAX_SCALE·ρ_k
 # ADMM tolerances with polishing (which recovers the exact active-set solution when it succeeds);
 # every plan is verified on the true SI and the bounds afterwards anyway (planner.decision).
-# Measured on itri_rrc (QPS, 300 steps): 1e-3 left 88 fallbacks and an SI of 1.14 on ground
-# truth, 1e-4 33 fallbacks, 1e-5 10 fallbacks (max SI 0.988) at ~2x the iterations of 1e-4.
+# Measured over the 16 runs of the scenario matrix (4 scenarios x QP/QPS x candidates 1/2), with
+# the relax variable at unit cost scale: 1e-5 kept 16 of 16 runs safe and at the goal, 1e-4 keeps
+# 15 at about half the ADMM iterations (ITRI HRC QP: 106 instead of 202 per solve on average).
+# The exception, two_link_rrc QP candidate 2 (a master robot chasing the arm), is as unsafe at
+# 1.2e-5 (SI 2.15): its outcome hangs on the tolerance, not on the accuracy.
 OSQP_SETTINGS: dict[str, float | int | bool] = {
-    "eps_abs": 1e-5,
-    "eps_rel": 1e-5,
+    "eps_abs": 1e-4,
+    "eps_rel": 1e-4,
     "max_iter": 10000,
     "polishing": True,
 }
@@ -173,17 +176,19 @@ class QPProblem:
         """2 N N_j (Table 4.1)."""
         return 2 * self.N * self.n
 
-    def solve(self, *, fast: bool = True) -> str:
+    def solve(self, *, fast: bool = True, time_limit: float | None = None) -> str:
         """Solve with OSQP, warm-started from the previous solution; returns a CVXPY status.
 
         ``fast`` (default) re-applies the parameters through the map CVXPY compiled once and
         updates OSQP in place (:class:`CompiledOSQP`); ``fast=False`` goes through
         ``Problem.solve`` (same problem data, CVXPY's own reduction chain each time).
+        ``time_limit`` (s, fast path only) stops OSQP's iterations after that long (status
+        ``user_limit``, the last iterate kept for the caller to verify).
         """
         if fast:
             if self._compiled is None:
                 self._compiled = CompiledOSQP(self.problem, OSQP_SETTINGS)
-            return self._compiled.solve()
+            return self._compiled.solve(time_limit)
         try:
             self.problem.solve(solver=cp.OSQP, warm_start=True, **OSQP_SETTINGS)
         except cp.error.SolverError:
@@ -264,6 +269,7 @@ class CompiledOSQP:
         self.settings = settings
         self.solver: osqp.OSQP | None = None
         self.last_iterations = 0
+        self._time_limit = 0.0  # OSQP's time_limit setting now in force (0: none)
 
     def _vector(self) -> np.ndarray:
         prog = self.prog
@@ -291,7 +297,9 @@ class CompiledOSQP:
         q = np.asarray(self._q_map @ pv).ravel()[:-1]
         return self._P, q, A, lower, upper
 
-    def solve(self) -> str:
+    def solve(self, time_limit: float | None = None) -> str:
+        """Update OSQP with the current parameter values and solve (``time_limit`` in s; None
+        or 0: none)."""
         P, q, A, lower, upper = self.problem_data()
         finite = np.isfinite(q).all() and np.isfinite(A.data).all()
         if not finite or np.isnan(lower).any() or np.isnan(upper).any():
@@ -304,6 +312,10 @@ class CompiledOSQP:
             self.solver = solver  # only once setup succeeded
         else:
             self.solver.update(q=q, l=lower, u=upper, Ax=A.data)
+        limit = max(float(time_limit), 1e-6) if time_limit else 0.0
+        if limit != self._time_limit:
+            self.solver.update_settings(time_limit=limit)
+            self._time_limit = limit
         res = self.solver.solve(raise_error=False)
         self.last_iterations = int(res.info.iter)
         status = _STATUS.get(res.info.status, "solver_error")

@@ -38,6 +38,9 @@ class RunOptions:
     # velocity (4.1)/(4.4); "cv2" constant velocity from a lag-free difference; "ca" constant
     # acceleration from the last three measurements (the default with exact sensing).
     estimator: str = "ca"
+    # Real time: every replan ends within T_c·Δt (planner.decision.PlannerConfig.deadline_s),
+    # as in the browser demo. Off for deterministic headless runs.
+    realtime: bool = False
 
 
 @dataclass
@@ -84,6 +87,7 @@ def planner_config(scenario: Scenario, options: RunOptions) -> PlannerConfig:
         epsilon=p["epsilon"],
         safety=safety,
         formulation=options.formulation,
+        deadline_s=scenario.Tc * scenario.dt if options.realtime else None,
     )
 
 
@@ -196,6 +200,7 @@ class Simulation:
                 "status": result.status,
                 "fallback": result.fallback,
                 "passes": result.passes,
+                "deadline_hit": result.deadline_hit,
             }
         )
 

@@ -35,7 +35,7 @@ def report() -> bench.BenchReport:
 
 
 def test_cases_have_sizes_and_sane_times(report: bench.BenchReport) -> None:
-    by = {c.formulation: c for c in report.cases}
+    by = {c.formulation: c for c in report.cases if not c.realtime}
     assert set(by) == {"nlp", "qp", "qps"}
     qp, qps, nlp = by["qp"], by["qps"], by["nlp"]
     # two-link, N = 16: 3 N N_j variables, 2 N N_j equalities; 2 rows × 2 links × 2 agents × N.
@@ -59,6 +59,18 @@ def test_cases_have_sizes_and_sane_times(report: bench.BenchReport) -> None:
     assert nlp.osqp_ms is None and nlp.floor_ms is None
     for c in report.cases:
         assert c.thesis == bench.DISSERTATION["two_link_rrc"][c.formulation]
+        assert c.deadline_hits == 0 or c.realtime
+
+
+def test_realtime_rows_follow_each_qp_row(report: bench.BenchReport) -> None:
+    labels = [(c.formulation, c.realtime) for c in report.cases]
+    assert labels == [("nlp", False), ("qp", False), ("qp", True), ("qps", False), ("qps", True)]
+    for c in report.cases:
+        if c.realtime:
+            assert c.n_steps == 4 and c.n_replans == 4
+            assert 0 <= c.deadline_hits <= c.n_replans
+    what = [t[0] for t in bench.targets(report)]
+    assert "every QP/QPS p99 replan ≤ T_c·Δt with the real-time deadline" in what
 
 
 def test_micro_benchmarks(report: bench.BenchReport) -> None:
@@ -77,7 +89,8 @@ def test_outputs(report: bench.BenchReport, tmp_path: Path) -> None:
     header = "| " + " | ".join(bench.TABLE_COLUMNS) + " |"
     assert header in md
     rows = [line for line in md.splitlines() if line.startswith("| two_link_rrc |")]
-    assert len(rows) == 3
+    assert len(rows) == 5
+    assert sum("| QP rt |" in r for r in rows) == 1 and sum("| QPS rt |" in r for r in rows) == 1
     assert all(r.count("|") == len(bench.TABLE_COLUMNS) + 1 for r in rows)
     qp_row = next(r for r in rows if "| QP |" in r)
     assert "96 (96)" in qp_row and "64 (64)" in qp_row and "128 (128)" in qp_row
@@ -87,7 +100,8 @@ def test_outputs(report: bench.BenchReport, tmp_path: Path) -> None:
     with csv_path.open(encoding="utf-8") as fh:
         data = list(csv.DictReader(fh))
     assert tuple(data[0]) == bench.CSV_COLUMNS
-    assert [d["formulation"] for d in data] == ["nlp", "qp", "qps"]
+    assert [d["formulation"] for d in data] == ["nlp", "qp", "qp", "qps", "qps"]
+    assert [d["realtime"] for d in data] == ["False", "False", "True", "False", "True"]
     qp = next(d for d in data if d["formulation"] == "qp")
     assert float(qp["mean_ms"]) > 0 and float(qp["thesis_mean_ms"]) == pytest.approx(8.2)
     assert int(qp["n_variables"]) == 96 and qp["thesis_inequalities"] == "128"

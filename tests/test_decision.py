@@ -201,3 +201,27 @@ def test_a_plan_riding_a_joint_limit_is_not_thrown_away() -> None:
     assert np.all(z[:, n:] <= sim.robot.qd_limit)
     assert np.all(u_ok <= u + 1e-15)
     assert np.any(rollout(z0, u, dt)[:, n:] > sim.robot.qd_limit)  # u itself overshoots
+
+
+def test_a_spent_deadline_ends_the_replan_with_a_verified_plan_or_a_fallback() -> None:
+    """With a 1 µs budget every replan is late: one pass, no evasive solve, no exception, a plan
+    within the limits; without a deadline the same run hits none."""
+    scenario = load_scenario("two_link_rrc")
+    sim = Simulation(scenario, RunOptions(formulation="qp", realtime=True))
+    sim.decision.config = replace(sim.decision.config, deadline_s=1e-6)
+    evasive: list[int] = []
+    original = sim.decision._evade
+    sim.decision._evade = lambda *a, **k: evasive.append(1) or original(*a, **k)  # type: ignore[method-assign]
+    sim.run(60)
+    reps = sim.log.replans
+    assert reps and all(r["deadline_hit"] for r in reps)
+    assert all(r["passes"] == 1 for r in reps)
+    assert evasive == []
+    robot = sim.robot
+    q = np.array([s.q for s in sim.log.steps])
+    qd = np.array([s.qd for s in sim.log.steps])
+    assert np.all((q >= robot.q_lower) & (q <= robot.q_upper))
+    assert np.all(np.abs(qd) <= robot.qd_limit)
+    plain = Simulation(scenario, RunOptions(formulation="qp"))
+    plain.run(20)
+    assert not any(r["deadline_hit"] for r in plain.log.replans)
