@@ -797,18 +797,18 @@ def targets(report: BenchReport) -> list[tuple[str, bool | None, str]]:
                 + (f"; SI above S_a + 1e-3 in {', '.join(unsafe)}" if unsafe else ""),
             )
         )
-        ratios = [(c.floor_ratio, c) for c in qp_cases if c.floor_ratio is not None]
-        if ratios:
-            over = [f"{c.scenario} {c.formulation.upper()}" for r, c in ratios if r > 2]
-            r, c = max(ratios, key=lambda rc: rc[0])
-            out.append(
-                (
-                    "whole mean replan ≤ 2× floor (mean linearize + bare OSQP)",
-                    not over,
-                    f"worst {c.scenario} {c.formulation.upper()} {r:.2f}×"
-                    + (f"; over: {', '.join(over)}" if over else ""),
-                )
+    ratios = [(c.floor_ratio, c) for c in qp_cases if c.floor_ratio is not None]
+    if ratios:
+        over = [f"{c.scenario} {c.formulation.upper()}" for r, c in ratios if r > 2]
+        r, c = max(ratios, key=lambda rc: rc[0])
+        out.append(
+            (
+                "whole mean replan ≤ 2× floor (mean linearize + bare OSQP)",
+                not over,
+                f"worst {c.scenario} {c.formulation.upper()} {r:.2f}×"
+                + (f"; over: {', '.join(over)}" if over else ""),
             )
+        )
     return out
 
 

@@ -201,6 +201,7 @@ class DecisionMaker:
         self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (z, u) of the last plan
         self._selected: list[np.ndarray] = [np.zeros(0, int) for _ in range(N)]
         self._margin = np.zeros((N, self.n_rows))
+        self._g_lin = np.zeros((N, self.n_rows))  # true rows at the last linearisation point
         self._soft: QPProblem | None = self._build_soft(self._capacity)
         # Trust bound ε (4.39)–(4.40) per state entry: on q always; on q̇ only for the thesis
         # rows, since the scaled rows and J_p (4.24) are exactly linear in q̇.
@@ -299,6 +300,8 @@ class DecisionMaker:
             sp,
             gradients=True,
         )
+        # the true rows g (N, R) at the linearisation point, for the QPS selection
+        self._g_lin = np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
         if self.config.rows == "thesis":
             c = np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
             grad = np.concatenate(
@@ -447,9 +450,11 @@ class DecisionMaker:
                 late, passes = True, passes - 1
                 break
             c, grad, bound = self._safety_rows(z_lin, pred)
-            if cfg.formulation == "qps" and passes == 1 and self.prev is None:
-                # first replan: select from the SI at the linearisation point
-                self._select_from(self.true_rows(z_lin, pred))
+            if cfg.formulation == "qps" and passes == 1:
+                # rows almost active at the linearisation point under the *new* prediction join
+                # the rows handed on from the last plan (section 4.6): the agents moved since
+                # that plan was made, and a row that became active would cost a second pass
+                self._select_from(self._g_lin, union=self.prev is not None)
             n_rows = self._fill_safety(c, grad, bound, z_lin)  # may grow (rebuild) the QPS block
             self._objective_params(z0, z_lin)
             p = self.qp.params
