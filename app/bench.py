@@ -213,6 +213,7 @@ class Capture:
     values: dict[str, np.ndarray]  # every CVXPY parameter of the QP, by name
     formulation: str
     capacity: int
+    q_only: int = 0
 
 
 @dataclass
@@ -277,6 +278,7 @@ def _capture(name: str, index: int, sim: Any) -> Capture:
         },
         formulation=sim.options.formulation,
         capacity=qp.capacity,
+        q_only=qp.q_only,
     )
 
 
@@ -482,7 +484,8 @@ def bench_overhead(cap: Capture, reps: int) -> dict[str, Any]:
     scenario = load_scenario(cap.scenario)
     cfg = planner_config(scenario, RunOptions(formulation=cap.formulation))
     decision = make_decision_maker(scenario, cfg)  # a fresh QP, built as the planner builds it
-    qp = decision.qp if decision.qp.capacity == cap.capacity else decision._build(cap.capacity)
+    same_shape = (decision.qp.capacity, decision.qp.q_only) == (cap.capacity, cap.q_only)
+    qp = decision.qp if same_shape else decision._build(cap.q_only, cap.capacity - cap.q_only)
     by_name = {p.name(): p for p in qp.problem.parameters()}
     for name, value in cap.values.items():
         by_name[name].value = value

@@ -194,15 +194,19 @@ class DecisionMaker:
         self.robot, self.config, self.goal, self.n_agents = robot, config, goal, n_agents
         N = config.N
         self.n_rows = 2 * robot.n_ell * n_agents  # candidate rows per step
-        self._capacity = self.n_rows if config.formulation == "qp" else min(self.n_rows, 16)
-        self.qp = self._build(self._capacity)
+        self.n_pairs = self.n_rows // 2  # rows [0, n_pairs): distance; [n_pairs, …): momentum
+        # Safety-block capacity per step: (distance rows on q alone, momentum rows); the QPS
+        # block starts small and doubles when a selection outgrows it.
+        cap = self.n_pairs if config.formulation == "qp" else min(self.n_pairs, 8)
+        self._capacity = (cap, cap)
+        self.qp = self._build(*self._capacity)
         self.z_lo = np.concatenate([robot.q_lower, -robot.qd_limit])
         self.z_hi = np.concatenate([robot.q_upper, robot.qd_limit])
         self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (z, u) of the last plan
         self._selected: list[np.ndarray] = [np.zeros(0, int) for _ in range(N)]
         self._margin = np.zeros((N, self.n_rows))
         self._g_lin = np.zeros((N, self.n_rows))  # true rows at the last linearisation point
-        self._soft: QPProblem | None = self._build_soft(self._capacity)
+        self._soft: QPProblem | None = self._build_soft(*self._capacity)
         # Trust bound ε (4.39)–(4.40) per state entry: on q always; on q̇ only for the thesis
         # rows, since the scaled rows and J_p (4.24) are exactly linear in q̇.
         n = robot.n
@@ -213,19 +217,23 @@ class DecisionMaker:
 
     # -- construction -------------------------------------------------------------------------
 
-    def _build(self, capacity: int) -> QPProblem:
+    def _build(self, cap_d: int, cap_m: int) -> QPProblem:
+        """The QP with cap_d distance rows (on q alone) and cap_m momentum rows per step."""
         r, c = self.robot, self.config
-        qp = QPProblem(n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=capacity, weights=c.weights)
+        qp = QPProblem(
+            n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=cap_d + cap_m, weights=c.weights,
+            q_only=cap_d,
+        )  # fmt: skip
         qp.params["u_lo"].value = -r.acc_limit
         qp.params["u_hi"].value = r.acc_limit
         return qp
 
-    def _build_soft(self, capacity: int) -> QPProblem:
+    def _build_soft(self, cap_d: int, cap_m: int) -> QPProblem:
         """The soft-constrained twin of the QP (the evasive fallback), compiled up front."""
         r, c = self.robot, self.config
         soft = QPProblem(
-            n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=capacity, weights=c.weights,
-            soft_penalty=SOFT_PENALTY,
+            n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=cap_d + cap_m, weights=c.weights,
+            soft_penalty=SOFT_PENALTY, q_only=cap_d,
         )  # fmt: skip
         soft.params["u_lo"].value = -r.acc_limit
         soft.params["u_hi"].value = r.acc_limit
@@ -377,7 +385,7 @@ class DecisionMaker:
         Row (k, r) reads m_krᵀ z_(k) ≤ bound − b_kr − c_kr + m_krᵀ z_k^0: (4.20) with a back-off
         b_kr ≥ 0 that is zero until the true SI of a solution exceeded S_a in that row.
         """
-        N, cap = self.config.N, self._capacity
+        N = self.config.N
         rhs = bound - self._margin - c + np.einsum("krc,kc->kr", grad, z_lin)
         relaxable = self._relaxable(N) + self._margin  # back-offs are soft, the rows hard
         # Each row divided by the norm of its gradient: the same half-space, far better
@@ -386,21 +394,29 @@ class DecisionMaker:
         grad, rhs, relaxable = grad * scale[..., None], rhs * scale, relaxable * scale
         if self.config.formulation == "qp":
             self.qp.set_safety_rows(grad, rhs, relaxable)
-            return N * cap
-        need = max((len(r) for r in self._selected), default=0)
-        if need > cap:  # grow the fixed-shape block once (one new canonicalisation)
-            while cap < need:
-                cap = min(self.n_rows, 2 * cap)
-            self._capacity = cap
-            self.qp = self._build(cap)
+            return N * self.n_rows
+        P = self.n_pairs
+        split = [(rows[rows < P], rows[rows >= P]) for rows in self._selected]
+        need = tuple(max((len(part[i]) for part in split), default=0) for i in (0, 1))
+        cap = list(self._capacity)
+        if need[0] > cap[0] or need[1] > cap[1]:  # grow once (one new canonicalisation)
+            for i in (0, 1):
+                while cap[i] < need[i]:
+                    cap[i] = min(P, 2 * cap[i])
+            self._capacity = (cap[0], cap[1])
+            self.qp = self._build(*self._capacity)
             self.rebuilds += 1
-        G = np.zeros((N, cap, grad.shape[-1]))
-        h = np.full((N, cap), PAD_RHS)
-        b = np.zeros((N, cap))
-        for k, rows in enumerate(self._selected):  # ≤ N short fancy-index copies
-            G[k, : len(rows)] = grad[k, rows]
-            h[k, : len(rows)] = rhs[k, rows]
-            b[k, : len(rows)] = relaxable[k, rows]
+        G = np.zeros((N, cap[0] + cap[1], grad.shape[-1]))
+        h = np.full((N, cap[0] + cap[1]), PAD_RHS)
+        b = np.zeros((N, cap[0] + cap[1]))
+        for k, (dist, mom) in enumerate(split):  # ≤ 2N short fancy-index copies
+            for rows, start in ((dist, 0), (mom, cap[0])):
+                slots = slice(start, start + len(rows))
+                G[k, slots], h[k, slots], b[k, slots] = (
+                    grad[k, rows],
+                    rhs[k, rows],
+                    relaxable[k, rows],
+                )
         self.qp.set_safety_rows(G, h, b)
         return int(sum(len(r) for r in self._selected))
 
@@ -584,13 +600,14 @@ class DecisionMaker:
     ) -> tuple[np.ndarray, np.ndarray, float] | None:
         """Solve the soft-constrained twin of the last QP (same parameter values), within
         ``time_limit`` seconds if given."""
-        if self._soft is None or self._soft.capacity != self.qp.capacity:
-            self._soft = self._build_soft(self.qp.capacity)
+        if self._soft is None or (self._soft.capacity, self._soft.q_only) != (
+            self.qp.capacity,
+            self.qp.q_only,
+        ):
+            self._soft = self._build_soft(self.qp.q_only, self.qp.capacity - self.qp.q_only)
         for key, param in self.qp.params.items():
             self._soft.params[key].save_value(np.asarray(param.value, dtype=float))
-        for mine, theirs in zip(
-            self._soft.G + self._soft.backoff, self.qp.G + self.qp.backoff, strict=True
-        ):
+        for mine, theirs in zip(self._soft.safety_params, self.qp.safety_params, strict=True):
             mine.save_value(np.asarray(theirs.value, dtype=float))
         self._soft.solve(time_limit=time_limit)
         if self._soft.u.value is None:

@@ -70,6 +70,10 @@ class QPProblem:
         N: planning horizon.
         dt: control period Δt.
         capacity: safety rows per horizon step.
+        q_only: how many of them (the first ones of each step) act on q alone: the distance
+            rows, whose q̇ coefficients are zero. They are given no q̇ columns at all, which
+            keeps their exact zeros out of OSQP's matrix (a fifth of its entries on the ITRI
+            arm's full QP, and as much of every ADMM iteration).
         weights: objective weights (fixed at build time: changing them rebuilds the problem).
         soft_penalty: if given, the safety rows become G z ≤ h + σ, σ ≥ 0 with the exact L1
             penalty ``soft_penalty``·Σσ: the problem is always feasible and its solution
@@ -86,8 +90,12 @@ class QPProblem:
         capacity: int,
         weights: QPWeights,
         soft_penalty: float | None = None,
+        q_only: int = 0,
     ) -> None:
+        if not 0 <= q_only <= capacity:
+            raise ValueError(f"q_only = {q_only} must lie in [0, capacity = {capacity}]")
         self.n, self.m, self.N, self.dt, self.capacity = n, m, N, dt, capacity
+        self.q_only = q_only
         self.weights = weights
         A, B = discrete_model(n, dt)
         Bw = B / dt  # z_(k+1) = A_d z_(k) + (B_d / Δt) w_(k)
@@ -129,17 +137,27 @@ class QPProblem:
         if weights.k_v > 0:
             cost += weights.k_v * cp.sum_squares(z[N - 1, n:])
 
-        # One (capacity × 2n) parameter block per step: G_k z_(k) (fast to canonicalise).
-        self.G = [cp.Parameter((capacity, 2 * n), name=f"G{k}") for k in range(N)]
-        g_z = cp.hstack([self.G[k] @ z[k] for k in range(N)])
+        # Parameter blocks per step (fast to canonicalise): G_k z_(k) = [Gq_k q_(k); Gz_k z_(k)]
+        # with Gq_k (q_only × n) for the rows on q alone and Gz_k ((capacity − q_only) × 2n).
+        self.Gq = [cp.Parameter((q_only, n), name=f"Gq{k}") for k in range(N)] if q_only else []
+        rest = capacity - q_only
+        self.Gz = [cp.Parameter((rest, 2 * n), name=f"Gz{k}") for k in range(N)] if rest else []
+        blocks = []
+        for k in range(N):
+            if q_only:
+                blocks.append(self.Gq[k] @ z[k, :n])
+            if rest:
+                blocks.append(self.Gz[k] @ z[k])
+        g_z = cp.hstack(blocks)
         # Relaxable back-off: row r of step k may give up ρ_k ∈ [0, 1] of its back-off
         # b_kr (a parameter, 0 on rows without one) at the price RELAX_PENALTY·ρ_k: the rows
         # themselves stay hard, only the safety margin inside them is soft.
         self.backoff = [cp.Parameter(capacity, name=f"b{k}") for k in range(N)]
-        # The solver sees the price paid, π_k = RELAX_PENALTY·ρ_k ∈ [0, RELAX_PENALTY], at unit
-        # cost: the same problem, but a cost vector of 1s instead of 1e3s, which OSQP's cost
-        # scaling would otherwise divide the whole objective by (measured on ITRI HRC QP
-        # replans: 178 instead of 494 ADMM iterations on average, same solutions).
+        # The solver's variable is π_k = RELAX_SCALE·ρ_k ∈ [0, RELAX_SCALE] at the price
+        # RELAX_PENALTY/RELAX_SCALE (= RELAX_SCALE): the same problem, but cost and variable of
+        # the scale of the rest instead of a cost of 1e3, by which OSQP's cost scaling would
+        # divide the whole objective (measured on ITRI HRC QP replans: about 180 instead of 494
+        # ADMM iterations per solve on average).
         self.relax_cost = cp.Variable(N, name="relax_cost")
         self.relax = self.relax_cost / RELAX_SCALE
         g_z = g_z - cp.hstack([self.backoff[k] * self.relax[k] for k in range(N)])
@@ -165,6 +183,22 @@ class QPProblem:
         self._compiled: CompiledOSQP | None = None
         self.safety_constraint = constraints[-1]
         assert self.problem.is_dpp()
+
+    @property
+    def safety_params(self) -> list[cp.Parameter]:
+        """Every parameter of the safety block (G and back-off), in a fixed order."""
+        return self.Gq + self.Gz + self.backoff
+
+    def safety_matrix(self) -> np.ndarray:
+        """G (N, capacity, 2n) as last written (zero q̇ columns for the q-only rows)."""
+        n, nq = self.n, self.q_only
+        G = np.zeros((self.N, self.capacity, 2 * n))
+        for k in range(self.N):
+            if nq:
+                G[k, :nq, :n] = self.Gq[k].value
+            if self.Gz:
+                G[k, nq:] = self.Gz[k].value
+        return G
 
     @property
     def n_variables(self) -> int:
@@ -201,8 +235,13 @@ class QPProblem:
         """Write the safety block: G (N, capacity, 2n), h (N, capacity) and the relaxable
         back-off already subtracted from h, (N, capacity) (default 0)."""
         # save_value skips CVXPY's per-assignment validation (shapes are fixed by construction).
-        for k, param in enumerate(self.G):
-            param.save_value(np.ascontiguousarray(G[k], dtype=float))
+        n, nq = self.n, self.q_only
+        if nq and np.any(G[:, :nq, n:]):
+            raise ValueError("the first q_only rows of each step must have zero q̇ coefficients")
+        for k, param in enumerate(self.Gq):
+            param.save_value(np.ascontiguousarray(G[k, :nq, :n], dtype=float))
+        for k, param in enumerate(self.Gz):
+            param.save_value(np.ascontiguousarray(G[k, nq:], dtype=float))
         self.params["h"].save_value(np.asarray(h, dtype=float).reshape(-1))
         b = np.zeros(h.shape) if backoff is None else backoff
         for k, param in enumerate(self.backoff):

@@ -143,7 +143,7 @@ def test_fast_path_matches_plain_cvxpy_on_a_real_replan() -> None:
     assert qp.solve(fast=True) == "optimal"
     u_fast, z_fast = np.array(qp.u.value), np.array(qp.z.value)
     assert qp.solve(fast=False) == "optimal"
-    G = np.stack([g.value for g in qp.G])
+    G = qp.safety_matrix()
     slack = qp.params["h"].value.reshape(len(G), -1) - np.einsum("krc,kc->kr", G, z_fast)
     assert slack.min() > -1e-5 and np.sum(slack < 1e-4) >= 1  # feasible, some rows active
     np.testing.assert_allclose(z_fast, qp.z.value, atol=1e-6)

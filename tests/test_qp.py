@@ -50,7 +50,7 @@ def test_solution_satisfies_dynamics_bounds_and_rows() -> None:
     np.testing.assert_allclose(z, z_prev @ A.T + u @ B.T, atol=1e-6)
     assert np.all(np.abs(u) <= 20 + 1e-6)
     assert np.all(np.abs(z) <= 1 + 1e-6)
-    G = np.stack([g.value for g in qp.G])
+    G = qp.safety_matrix()
     lhs = np.einsum("krc,kc->kr", G, z)
     assert np.all(lhs <= qp.params["h"].value.reshape(N, CAP) + 1e-5)
 
@@ -116,3 +116,29 @@ def test_padding_rows_never_bind() -> None:
     plain = cp.Problem(qp.problem.objective, qp.problem.constraints[:-1])
     plain.solve(solver=cp.OSQP, eps_abs=1e-8, eps_rel=1e-8)
     np.testing.assert_allclose(u_pad, qp.u.value, atol=1e-3)
+
+
+def test_rows_on_q_alone_give_the_solution_of_the_full_block() -> None:
+    """q_only rows drop their (zero) q̇ columns: same problem, same solution; and a non-zero q̇
+    coefficient in one of them is refused rather than silently dropped."""
+    rng = np.random.default_rng(7)
+    weights = QPWeights(k_p=100.0, k_pns=0.04, k_u=0.0025)
+    full = QPProblem(n=n, m=m, N=N, dt=0.01, capacity=CAP, weights=weights)
+    split = QPProblem(n=n, m=m, N=N, dt=0.01, capacity=CAP, weights=weights, q_only=2)
+    _randomize(full, rng)
+    G = full.safety_matrix()
+    G[:, :2, n:] = 0.0  # distance-like rows: no q̇ coefficients
+    h = full.params["h"].value.reshape(N, CAP)
+    full.set_safety_rows(G, h)
+    for key, param in full.params.items():
+        split.params[key].value = param.value
+    split.set_safety_rows(G, h)
+    np.testing.assert_array_equal(split.safety_matrix(), G)
+    assert full.solve() == "optimal" and split.solve() == "optimal"
+    np.testing.assert_allclose(split.u.value, full.u.value, atol=1e-3)
+    np.testing.assert_allclose(split.z.value, full.z.value, atol=1e-5)
+    assert split._compiled is not None and full._compiled is not None
+    assert split._compiled._A_indices.size < full._compiled._A_indices.size  # fewer entries
+    G[0, 1, n] = 0.5
+    with pytest.raises(ValueError, match="q_only"):
+        split.set_safety_rows(G, h)
