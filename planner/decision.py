@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -309,7 +310,7 @@ class DecisionMaker:
             gradients=True,
         )
         # the true rows g (N, R) at the linearisation point, for the QPS selection
-        self._g_lin = np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
+        self._g_lin = self.rows_from_terms(terms, pred, N)
         if self.config.rows == "thesis":
             c = np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
             grad = np.concatenate(
@@ -375,6 +376,10 @@ class DecisionMaker:
             self.robot, state, pred.centers[:N], pred.planning_matrices[:N], pred.velocities[:N],
             self.config.safety,
         )  # fmt: skip
+        return self.rows_from_terms(terms, pred, N)
+
+    def rows_from_terms(self, terms: Any, pred: AgentPrediction, N: int) -> np.ndarray:
+        """g (N, R) = [g_a of (4.16a)/(4.19a), g_b of (4.16b)/(4.19b)] from evaluated terms."""
         return np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
 
     def _fill_safety(

@@ -75,7 +75,6 @@ from scipy.stats import chi2, norm
 
 from planner.agents import AgentPrediction, JointSpaceEstimator, TaskSpaceEstimator
 from planner.decision import DecisionMaker
-from planner.safety import evaluate
 from planner.scenario import Scenario
 from planner.simulation import RunOptions, Simulation
 
@@ -520,20 +519,15 @@ class ChanceDecisionMaker(DecisionMaker):
     are the parent's.
     """
 
-    def true_rows(self, z: np.ndarray, pred: AgentPrediction) -> np.ndarray:
+    def rows_from_terms(self, terms: Any, pred: AgentPrediction, N: int) -> np.ndarray:
         if pred.momentum_margin is None:
-            return super().true_rows(z, pred)
-        n, N, sp = self.robot.n, len(z), self.config.safety
-        state = self.robot.link_state(z[:, :n], z[:, n:])
-        t = evaluate(
-            self.robot, state, pred.centers[:N], pred.planning_matrices[:N], pred.velocities[:N],
-            sp,
-        )  # fmt: skip
-        s = t.p + self.robot.mass[None, :, None] * pred.momentum_margin[:N, None, :]
-        g_b = sp.k_msi * s * np.abs(s) / np.maximum(t.d2, sp.d2_floor)
+            return super().rows_from_terms(terms, pred, N)
+        sp = self.config.safety
+        s = terms.p + self.robot.mass[None, :, None] * pred.momentum_margin[:N, None, :]
+        g_b = sp.k_msi * s * np.abs(s) / np.maximum(terms.d2, sp.d2_floor)
         if sp.candidate == 1:
-            g_b = g_b + t.g_a
-        return np.concatenate([t.g_a.reshape(N, -1), g_b.reshape(N, -1)], axis=1)
+            g_b = g_b + terms.g_a
+        return np.concatenate([terms.g_a.reshape(N, -1), g_b.reshape(N, -1)], axis=1)
 
 
 # --------------------------------------------------------------------------------------------
