@@ -166,6 +166,14 @@ SOFT_PENALTY = 1e4  # exact L1 penalty of the evasive soft QP
 C_MSI_MIN = 1e-3  # m/s: floor of c_msi in the derivative of its square root
 
 
+def _time_left(deadline: float | None) -> float | None:
+    """OSQP time limit (s) for a solve starting now: what is left before the deadline minus
+    the reserve, at least MIN_SOLVE_S; ``None`` without a deadline."""
+    if deadline is None:
+        return None
+    return max(deadline - DEADLINE_RESERVE_S - time.perf_counter(), MIN_SOLVE_S)
+
+
 def _momentum_bound(d2: np.ndarray, sp: SafetyParams) -> tuple[np.ndarray, np.ndarray]:
     """c_msi of (6.42) and dc_msi/dd².
 
@@ -206,7 +214,6 @@ class DecisionMaker:
         self.prev: tuple[np.ndarray, np.ndarray] | None = None  # (z, u) of the last plan
         self._selected: list[np.ndarray] = [np.zeros(0, int) for _ in range(N)]
         self._margin = np.zeros((N, self.n_rows))
-        self._g_lin = np.zeros((N, self.n_rows))  # true rows at the last linearisation point
         self._soft: QPProblem | None = self._build_soft(*self._capacity)
         # Trust bound ε (4.39)–(4.40) per state entry: on q always; on q̇ only for the thesis
         # rows, since the scaled rows and J_p (4.24) are exactly linear in q̇.
@@ -292,8 +299,9 @@ class DecisionMaker:
 
     def _safety_rows(
         self, z_lin: np.ndarray, pred: AgentPrediction
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Values c (N, R), gradients m (N, R, 2n) and bounds (N, R) of every candidate row.
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Values c (N, R), gradients m (N, R, 2n) and bounds (N, R) of every candidate row,
+        and the true rows g (N, R) at z_lin (:meth:`rows_from_terms`, for the QPS selection).
 
         Row r of step k reads c_kr + m_krᵀ (z_(k) − z_k^0) ≤ bound_kr: (4.20) with (4.21)/(4.22)
         (``rows="thesis"``, bound S_a) or the scaled form (bound 0 or −k_dsi/S_a).
@@ -309,14 +317,13 @@ class DecisionMaker:
             sp,
             gradients=True,
         )
-        # the true rows g (N, R) at the linearisation point, for the QPS selection
-        self._g_lin = self.rows_from_terms(terms, pred, N)
+        g = self.rows_from_terms(terms, pred, N)
         if self.config.rows == "thesis":
             c = np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
             grad = np.concatenate(
                 [terms.grad_a.reshape(N, -1, 2 * n), terms.grad_b.reshape(N, -1, 2 * n)], axis=1
             )
-            return c, grad, np.full_like(c, sp.S_a)
+            return c, grad, np.full_like(c, sp.S_a), g
         # ∂d² from ∂(k_dsi/d²_e) = −k_dsi ∂d²/d²_e² (exact, also where d² is floored).
         d2e = np.maximum(terms.d2, sp.d2_floor)
         grad_d2 = -terms.grad_a * (d2e**2 / sp.k_dsi)[..., None]
@@ -327,7 +334,7 @@ class DecisionMaker:
         g_b = grad_p - dc_dd2[..., None] * grad_d2
         c = np.concatenate([c_a.reshape(N, -1), c_b.reshape(N, -1)], axis=1)
         grad = np.concatenate([g_a.reshape(N, -1, 2 * n), g_b.reshape(N, -1, 2 * n)], axis=1)
-        return c, grad, self._scaled_bounds(N, c_a[0].size)
+        return c, grad, self._scaled_bounds(N, c_a[0].size), g
 
     def _safety_rows_values(
         self, z: np.ndarray, pred: AgentPrediction
@@ -417,11 +424,9 @@ class DecisionMaker:
         for k, (dist, mom) in enumerate(split):  # ≤ 2N short fancy-index copies
             for rows, start in ((dist, 0), (mom, cap[0])):
                 slots = slice(start, start + len(rows))
-                G[k, slots], h[k, slots], b[k, slots] = (
-                    grad[k, rows],
-                    rhs[k, rows],
-                    relaxable[k, rows],
-                )
+                G[k, slots] = grad[k, rows]
+                h[k, slots] = rhs[k, rows]
+                b[k, slots] = relaxable[k, rows]
         self.qp.set_safety_rows(G, h, b)
         return int(sum(len(r) for r in self._selected))
 
@@ -470,12 +475,12 @@ class DecisionMaker:
             if deadline is not None and passes > 1 and t0 >= deadline - DEADLINE_RESERVE_S:
                 late, passes = True, passes - 1
                 break
-            c, grad, bound = self._safety_rows(z_lin, pred)
+            c, grad, bound, g_lin = self._safety_rows(z_lin, pred)
             if cfg.formulation == "qps" and passes == 1:
                 # rows almost active at the linearisation point under the *new* prediction join
                 # the rows handed on from the last plan (section 4.6): the agents moved since
                 # that plan was made, and a row that became active would cost a second pass
-                self._select_from(self._g_lin, union=self.prev is not None)
+                self._select_from(g_lin, union=self.prev is not None)
             n_rows = self._fill_safety(c, grad, bound, z_lin)  # may grow (rebuild) the QPS block
             self._objective_params(z0, z_lin)
             p = self.qp.params
@@ -494,10 +499,7 @@ class DecisionMaker:
                 )
             )
             t1 = time.perf_counter()
-            limit = None
-            if deadline is not None:
-                limit = max(deadline - DEADLINE_RESERVE_S - t1, MIN_SOLVE_S)
-            status = self.qp.solve(time_limit=limit)
+            status = self.qp.solve(time_limit=_time_left(deadline))
             t2 = time.perf_counter()
             late = late or (deadline is not None and t2 >= deadline - DEADLINE_RESERVE_S)
             lin_s += t1 - t0
@@ -527,11 +529,8 @@ class DecisionMaker:
             result_z, result_u, max_si, g_result = best
         else:
             t0 = time.perf_counter()
-            soft_limit = None
-            if deadline is not None:
-                soft_limit = max(deadline - DEADLINE_RESERVE_S - time.perf_counter(), MIN_SOLVE_S)
             result_z, result_u, max_si, fallback = self._fallback(
-                z0, pred, evade=not late, time_limit=soft_limit
+                z0, pred, evade=not late, time_limit=_time_left(deadline)
             )
             solve_s += time.perf_counter() - t0
             status = f"{status}->{fallback}"
