@@ -301,3 +301,17 @@ def test_a_scenario_may_name_a_robot_spec_relative_to_itself(tmp_path: Path) -> 
     scn = load_scenario(tmp_path / "bad.toml")
     assert scn.robot.urdf_path == good.parent / "two_link.urdf"
     assert scn.robot.name == "two_link"
+
+
+def test_run_realtime_logs_deadline_hits(tmp_path: Path) -> None:
+    """``run --realtime`` plans with the T_c·Δt deadline; every replan records ``deadline_hit``."""
+    import json
+
+    from app.cli import main
+
+    out = tmp_path / "rt"
+    assert main(["run", "two_link_rrc", "--formulation", "qp", "--steps", "5", "--realtime",
+                 "--out", str(out)]) == 0  # fmt: skip
+    replans = json.loads((out / "log.json").read_text())["replans"]
+    assert len(replans) == 5
+    assert all(isinstance(r["deadline_hit"], bool) for r in replans)
