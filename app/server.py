@@ -571,6 +571,12 @@ def status_markdown(s: dict[str, Any]) -> str:
             "**Braking**: an agent is too close for any safe plan (fallback *brake*); the "
             "robot resumes when it leaves.",
         ]
+    elif s["fallback"] == "evade":
+        lines += [
+            "",
+            "**Evading**: no plan keeps the SI below S_a; the robot follows the plan that "
+            "exceeds it least, which beat braking (fallback *evade*).",
+        ]
     elif s["fallback"] == "kept_previous":
         lines += ["", "No new safe plan: following the previous one (fallback *kept_previous*)."]
     if s["held"]:

@@ -314,3 +314,14 @@ def test_serve_command_line() -> None:
     assert main(["serve", "--scenario", "no_such_scenario"]) == 2
     with pytest.raises(SystemExit):
         build_parser().parse_args(["serve", "--port", "70000"])
+
+
+@pytest.mark.parametrize(
+    ("fallback", "words"),
+    [("brake", "Braking"), ("evade", "Evading"), ("kept_previous", "previous one"), (None, None)],
+)
+def test_status_explains_each_fallback(fresh: DemoApp, fallback: str | None, words: str) -> None:
+    status = dict(fresh.status(), fallback=fallback)
+    text = status_markdown(status)
+    explained = [w for w in ("Braking", "Evading", "previous one") if w in text]
+    assert explained == ([words] if words else [])
