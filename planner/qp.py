@@ -13,6 +13,7 @@ fills unused rows with an inactive padding row (0 ≤ 1), so a varying selection
 
 from __future__ import annotations
 
+import signal
 from dataclasses import dataclass
 
 import cvxpy as cp
@@ -356,6 +357,10 @@ class CompiledOSQP:
             self.solver.update_settings(time_limit=limit)
             self._time_limit = limit
         res = self.solver.solve(raise_error=False)
+        if res.info.status_val == osqp.SolverStatus.OSQP_SIGINT:
+            # OSQP traps SIGINT while it iterates and only stops itself: hand the user's Ctrl+C
+            # back to Python (KeyboardInterrupt in the main thread), whichever thread solved
+            signal.raise_signal(signal.SIGINT)
         self.last_iterations = int(res.info.iter)
         status = _STATUS.get(res.info.status, "solver_error")
         # An unconverged iterate is still returned: the caller verifies every candidate plan

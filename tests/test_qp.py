@@ -142,3 +142,23 @@ def test_rows_on_q_alone_give_the_solution_of_the_full_block() -> None:
     G[0, 1, n] = 0.5
     with pytest.raises(ValueError, match="q_only"):
         split.set_safety_rows(G, h)
+
+
+def test_a_ctrl_c_that_osqp_trapped_reaches_python(monkeypatch: pytest.MonkeyPatch) -> None:
+    """OSQP catches SIGINT during its iterations and returns status OSQP_SIGINT; the fast path
+    re-raises it so that Ctrl+C still stops ``ellipsafe serve`` / ``run``."""
+    import osqp
+
+    qp = _filled(np.random.default_rng(8))
+    assert qp.solve() == "optimal"
+    solver = qp._compiled.solver
+    real = solver.solve
+
+    def interrupted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        res = real(*args, **kwargs)
+        res.info.status_val = osqp.SolverStatus.OSQP_SIGINT
+        return res
+
+    monkeypatch.setattr(solver, "solve", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        qp.solve()
