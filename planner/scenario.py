@@ -27,6 +27,7 @@ Every problem raises :class:`SpecError` with one sentence naming the file and th
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -547,6 +548,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         },
     )
     name = reader.string(data, "name")
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name):  # names output folders
+        raise reader.fail("name", "must be letters, digits, '_', '-' or '.', not starting with '.'")
     description = reader.string(data, "description", default="")
     try:
         robot = load_robot(_robot_ref(reader, reader.string(data, "robot")))

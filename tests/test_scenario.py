@@ -240,6 +240,8 @@ BAD = [
     ),
     ("itri_rrc", "base_yaw =", "base_yaw = nan #", "agents.base_yaw: must be finite"),
     ("two_link_rrc", "q_start = [", "q_start = [7.0, ", "agents.q_start: must have shape"),
+    (HRC, 'name = "two_link_hrc"', 'name = "../../etc/x"', "name: must be letters"),
+    (HRC, 'name = "two_link_hrc"', 'name = ""', "name: must be letters"),
 ]
 
 
