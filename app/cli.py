@@ -9,7 +9,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from app.noise_cli import positive_int
+from app.noise_cli import nonnegative_int, positive_int
 from planner.exceptions import EllipsafeError
 
 EXIT_USAGE = 2
@@ -44,6 +44,14 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         help="end every replan within T_c*dt, as a real controller must (results then depend "
         "on this machine's speed); default: no deadline, repeatable",
     )
+    p.add_argument(
+        "--lookahead",
+        type=nonnegative_int,
+        default=None,
+        metavar="STEPS",
+        help="control steps past the horizon that the soft look-ahead rows check (default: the "
+        "scenario's params.lookahead_steps; 0: the dissertation's horizon only)",
+    )
     from app.noise_cli import add_noise_arguments
 
     add_noise_arguments(p)
@@ -66,6 +74,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         stop_at_goal=args.steps is None,
         estimator=args.estimator,
         realtime=args.realtime,
+        lookahead=args.lookahead,
     )
     from app.noise_cli import make_simulation, noise_settings
 

@@ -61,6 +61,12 @@ class PlannerConfig:
             p|p| at p = 0 (a robot at rest would otherwise see no momentum constraint).
         max_passes: verification passes (solve, check the true SI, re-linearise).
         violation_tol: how far above S_a the true SI of an accepted plan may be.
+        lookahead_steps: how far past the horizon (control steps) the last planned position is
+            checked against the agents extrapolated at their predicted velocity at step N, as
+            if the robot stopped there (soft rows, :meth:`DecisionMaker._lookahead_rows`).
+            0: the dissertation's horizon only.
+        lookahead_samples: times at which that extrapolation is sampled (evenly, ending at
+            N + lookahead_steps).
         deadline_s: real-time budget of one replan (T_c·Δt in the browser demo), or ``None``
             (no limit: deterministic runs). Each solve gets what is left of it; once it is
             spent no further pass starts and the evasive solve is skipped, so a late replan
@@ -79,6 +85,8 @@ class PlannerConfig:
     violation_tol: float = 1e-4
     rows: str = "scaled"
     backoff: float = 0.02
+    lookahead_steps: int = 0
+    lookahead_samples: int = 4
     deadline_s: float | None = None
 
 
@@ -124,24 +132,36 @@ def rollout(z0: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     return z
 
 
-def saturate_velocity(
-    z0: np.ndarray, u: np.ndarray, dt: float, qd_limit: np.ndarray, acc_limit: np.ndarray
+def saturate_inputs(
+    z0: np.ndarray,
+    u: np.ndarray,
+    dt: float,
+    qd_limit: np.ndarray,
+    acc_limit: np.ndarray,
+    q_bounds: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Inputs u (N, n) changed as little as possible so that every q̇_(k+1) = q̇_(k) + Δt u_(k)
-    stays within ±qd_limit (and u within ±acc_limit).
+    stays within ±qd_limit, u within ±acc_limit and, with ``q_bounds`` = (q_lo, q_hi), every
+    q_(k+1) = q_(k) + Δt q̇_(k) + Δt²/2 u_(k) within them, one step at a time.
 
-    A QP solution that rides a velocity limit (a robot fleeing at full speed) overshoots it by
-    the solver's tolerance; without this the exact rollout would leave the bounds and the whole
-    plan be thrown away. Where the limit cannot be kept within the acceleration bounds the
-    velocity stays outside and the caller rejects the plan.
+    A QP solution that rides a velocity or position limit (a robot fleeing at full speed, an
+    arm parked against a joint stop) overshoots it by the solver's tolerance; without this the
+    exact rollout would leave the bounds and the whole plan be thrown away. Where a limit cannot
+    be kept within the acceleration bounds the state stays outside and the caller rejects the
+    plan.
     """
     n = u.shape[-1]
     out = np.clip(u, -acc_limit, acc_limit)
-    qd = np.array(z0[n:], dtype=float)
+    q, qd = np.array(z0[:n], dtype=float), np.array(z0[n:], dtype=float)
     for k in range(len(out)):  # N ≤ 16 steps, each depending on the last
-        lo = np.clip((-qd_limit - qd) / dt, -acc_limit, acc_limit)  # lo ≤ hi always
-        hi = np.clip((qd_limit - qd) / dt, -acc_limit, acc_limit)
+        lo, hi = (-qd_limit - qd) / dt, (qd_limit - qd) / dt
+        if q_bounds is not None:
+            lo = np.maximum(lo, 2.0 * (q_bounds[0] - q - dt * qd) / dt**2)
+            hi = np.minimum(hi, 2.0 * (q_bounds[1] - q - dt * qd) / dt**2)
+        hi = np.clip(hi, -acc_limit, acc_limit)
+        lo = np.minimum(np.clip(lo, -acc_limit, acc_limit), hi)
         out[k] = np.clip(out[k], lo, hi)
+        q = q + dt * qd + 0.5 * dt**2 * out[k]
         qd = qd + dt * out[k]
     return out
 
@@ -159,11 +179,13 @@ def brake_inputs(qd: np.ndarray, acc_limit: np.ndarray, dt: float, N: int) -> np
 # rad, rad/s: the QP's state bounds lie this far inside the limits, so that OSQP's tolerance
 # (measured up to ~3e-5 rad on plans that ride a joint limit) never carries a plan outside them
 BOUND_INSET = 1e-3
+ROUNDING_MARGIN = 1e-9  # rad: how far inside a joint stop the saturated rollout stays
 DEADLINE_RESERVE_S = 1e-3  # of a replan's deadline: kept for verification and the fallbacks
 MIN_SOLVE_S = 2e-4  # the shortest OSQP time limit a pass gets
 ROW_NORM_FLOOR = 1e-9
 SOFT_PENALTY = 1e4  # exact L1 penalty of the evasive soft QP
 C_MSI_MIN = 1e-3  # m/s: floor of c_msi in the derivative of its square root
+LOOKAHEAD_AGENTS = 3  # look-ahead rows per link and sample: the nearest agent ellipsoids
 
 
 def _time_left(deadline: float | None) -> float | None:
@@ -208,6 +230,11 @@ class DecisionMaker:
         # block starts small and doubles when a selection outgrows it.
         cap = self.n_pairs if config.formulation == "qp" else min(self.n_pairs, 8)
         self._capacity = (cap, cap)
+        self.n_lookahead = (
+            2 * config.lookahead_samples * robot.n_ell * min(n_agents, LOOKAHEAD_AGENTS)
+            if config.lookahead_steps > 0
+            else 0
+        )
         self.qp = self._build(*self._capacity)
         self.z_lo = np.concatenate([robot.q_lower, -robot.qd_limit])
         self.z_hi = np.concatenate([robot.q_upper, robot.qd_limit])
@@ -226,25 +253,29 @@ class DecisionMaker:
     # -- construction -------------------------------------------------------------------------
 
     def _build(self, cap_d: int, cap_m: int) -> QPProblem:
-        """The QP with cap_d distance rows (on q alone) and cap_m momentum rows per step."""
+        """The QP with cap_d distance rows (on q alone) and cap_m momentum rows per step,
+        compiled."""
         r, c = self.robot, self.config
         qp = QPProblem(
             n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=cap_d + cap_m, weights=c.weights,
-            q_only=cap_d,
+            q_only=cap_d, lookahead_rows=self.n_lookahead,
         )  # fmt: skip
         qp.params["u_lo"].value = -r.acc_limit
         qp.params["u_hi"].value = r.acc_limit
+        qp.compile()  # canonicalised here, not inside the first replan
         return qp
 
     def _build_soft(self, cap_d: int, cap_m: int) -> QPProblem:
-        """The soft-constrained twin of the QP (the evasive fallback), compiled up front."""
+        """The soft-constrained twin of the QP (the evasive fallback), compiled up front: its
+        canonicalisation (30–40 ms) would otherwise land inside the first replan that needs it."""
         r, c = self.robot, self.config
         soft = QPProblem(
             n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=cap_d + cap_m, weights=c.weights,
-            soft_penalty=SOFT_PENALTY, q_only=cap_d,
+            soft_penalty=SOFT_PENALTY, q_only=cap_d, lookahead_rows=self.n_lookahead,
         )  # fmt: skip
         soft.params["u_lo"].value = -r.acc_limit
         soft.params["u_hi"].value = r.acc_limit
+        soft.compile()
         return soft
 
     def reset(self) -> None:
@@ -352,6 +383,54 @@ class DecisionMaker:
         c_a, c_b = -t.d2.reshape(N, -1), c_b.reshape(N, -1)
         return np.concatenate([c_a, c_b], axis=1), None, self._scaled_bounds(N, c_a.shape[1])
 
+    def _lookahead_rows(
+        self, z_lin: np.ndarray, pred: AgentPrediction
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Soft rows on the last planned position q_(N): parked there, the robot would keep
+        both safety inequalities against the agents extrapolated past the horizon.
+
+        The receding horizon (N Δt: 0.12–0.16 s) is shorter than the time a robot needs to get
+        out of the way of an agent sweeping towards it: a plan may end where the agent will be
+        a moment later, or where its approach speed exceeds what the MSI allows at that
+        distance, and the next replans find no feasible plan at all (a master robot chasing
+        the arm). These rows carry the scaled rows of (4.20a) and (4.20b) (the same ones as
+        :meth:`_safety_rows`, with the back-off) to the agents at
+        t_s = (N + s·lookahead_steps/S) Δt, s = 1 … S: centres c_N + (t_s − N Δt) ċ_N, velocity
+        ċ_N and ellipsoid of the prediction's step N, the robot at rest at q_N, linearised
+        around q_N^0. Per link and sample only the LOOKAHEAD_AGENTS nearest agents enter.
+        The rows are soft (price LOOKAHEAD_PENALTY per unit): they steer the plan but never
+        make the QP infeasible, and the verification of a plan does not check them.
+
+        Returns G_T (R_T, n) and h_T (R_T,), rows normalised by their gradient.
+        """
+        cfg, sp, n = self.config, self.config.safety, self.robot.n
+        S, N = cfg.lookahead_samples, cfg.N
+        ahead = cfg.dt * cfg.lookahead_steps * np.arange(1, S + 1) / S  # (S,) s past step N
+        vel = np.broadcast_to(pred.velocities[N - 1], (S, *pred.velocities.shape[1:]))
+        centers = pred.centers[N - 1] + ahead[:, None, None] * vel
+        P = np.broadcast_to(pred.planning_matrices[N - 1], (S, *pred.planning_matrices.shape[1:]))
+        q_end = np.broadcast_to(z_lin[N - 1, :n], (S, n))
+        state = self.robot.link_state(q_end, np.zeros_like(q_end))
+        terms = evaluate(self.robot, state, centers, P, vel, sp, gradients=True)
+        d2e = np.maximum(terms.d2, sp.d2_floor)  # (S, N_e, N_o)
+        grad_d2 = -terms.grad_a * (d2e**2 / sp.k_dsi)[..., None]
+        c_msi, dc_dd2 = _momentum_bound(terms.d2, sp)
+        margin = 0.0
+        if pred.momentum_margin is not None:
+            margin = self.robot.mass[None, :, None] * pred.momentum_margin[N - 1][None, None, :]
+        b = self._scaled_bounds(1, 1)[0]  # (distance, momentum) bounds with the back-off
+        c = np.stack([-terms.d2, terms.p - c_msi + margin])  # (2, S, N_e, N_o)
+        grad = np.stack([-grad_d2, terms.grad_p - dc_dd2[..., None] * grad_d2])[..., :n]
+        k = min(self.n_agents, LOOKAHEAD_AGENTS)
+        near = np.argsort(terms.d2, axis=-1)[..., :k]  # (S, N_e, k)
+        c = np.take_along_axis(c, near[None], axis=-1).reshape(2, -1)
+        grad = np.take_along_axis(grad, near[None, ..., None], axis=-2).reshape(2, -1, n)
+        # c + ∇ᵀ(q − q^0) ≤ b  ⇔  ∇ᵀ q ≤ b − c + ∇ᵀ q^0
+        rhs = b[:, None] - c + grad @ z_lin[N - 1, :n]
+        grad, rhs = grad.reshape(-1, n), rhs.reshape(-1)
+        scale = 1.0 / np.maximum(np.linalg.norm(grad, axis=-1), ROW_NORM_FLOOR)
+        return grad * scale[:, None], rhs * scale
+
     def _relaxable(self, N: int) -> np.ndarray:
         """The part of each row's bound the QP may give up (the back-off), (N, R)."""
         if self.config.rows == "thesis":
@@ -417,6 +496,7 @@ class DecisionMaker:
                     cap[i] = min(P, 2 * cap[i])
             self._capacity = (cap[0], cap[1])
             self.qp = self._build(*self._capacity)
+            self._soft = self._build_soft(*self._capacity)
             self.rebuilds += 1
         G = np.zeros((N, cap[0] + cap[1], grad.shape[-1]))
         h = np.full((N, cap[0] + cap[1]), PAD_RHS)
@@ -482,6 +562,8 @@ class DecisionMaker:
                 # that plan was made, and a row that became active would cost a second pass
                 self._select_from(g_lin, union=self.prev is not None)
             n_rows = self._fill_safety(c, grad, bound, z_lin)  # may grow (rebuild) the QPS block
+            if self.n_lookahead:
+                self.qp.set_lookahead_rows(*self._lookahead_rows(z_lin, pred))
             self._objective_params(z0, z_lin)
             p = self.qp.params
             p["z0"].save_value(np.asarray(z0, dtype=float))
@@ -557,13 +639,16 @@ class DecisionMaker:
         self, z0: np.ndarray, u: np.ndarray, pred: AgentPrediction
     ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
         """Exact states of inputs u (kept within the acceleration and velocity limits by
-        :func:`saturate_velocity`), the worst true SI row and g.
+        :func:`saturate_inputs`), the worst true SI row and g.
 
         A plan leaving the state bounds counts as infinitely unsafe.
         """
         r = self.robot
         qd_limit = r.qd_limit - BOUND_INSET  # the limits the QP itself was given
-        u = saturate_velocity(z0, u, self.config.dt, qd_limit, r.acc_limit)
+        # the joint stops themselves (a hair inside, for rounding): the QP's inset bounds keep
+        # its plans BOUND_INSET inside, this only takes back a solver's overshoot past the stop
+        q_bounds = (r.q_lower + ROUNDING_MARGIN, r.q_upper - ROUNDING_MARGIN)
+        u = saturate_inputs(z0, u, self.config.dt, qd_limit, r.acc_limit, q_bounds)
         z = rollout(z0, u, self.config.dt)  # exact states of the inputs (no solver tolerance)
         g = self.true_rows(z, pred)
         inside = np.all((z >= self.z_lo) & (z <= self.z_hi)) and np.all(np.isfinite(g))

@@ -14,8 +14,10 @@ fills unused rows with an inactive padding row (0 ≤ 1), so a varying selection
 from __future__ import annotations
 
 import signal
+import time
 from dataclasses import dataclass
 
+import clarabel
 import cvxpy as cp
 import numpy as np
 import osqp
@@ -24,19 +26,35 @@ import scipy.sparse as sp
 PAD_RHS = 1.0  # padding rows read 0·z ≤ 1: always satisfied, never active
 RELAX_PENALTY = 1e3  # price of giving up a whole step's back-off
 RELAX_SCALE = float(np.sqrt(RELAX_PENALTY))  # the solver's variable is RELAX_SCALE·ρ_k
+# price per unit of violated look-ahead row (rows normalised by their gradient: ≈ rad of q_(N))
+LOOKAHEAD_PENALTY = 1e3
 # ADMM tolerances with polishing (which recovers the exact active-set solution when it succeeds);
 # every plan is verified on the true SI and the bounds afterwards anyway (planner.decision).
 # Measured over the 16 runs of the scenario matrix (4 scenarios x QP/QPS x candidates 1/2), with
-# the relax variable at unit cost scale: 1e-5 kept 16 of 16 runs safe and at the goal, 1e-4 keeps
-# 15 at about half the ADMM iterations (ITRI HRC QP: 106 instead of 202 per solve on average).
-# The exception, two_link_rrc QP candidate 2 (a master robot chasing the arm), is as unsafe at
-# 1.2e-5 (SI 2.15): its outcome hangs on the tolerance, not on the accuracy.
+# the relax variable at unit cost scale: 1e-5 and 1e-4 gave the same outcomes at about half the
+# ADMM iterations for 1e-4 (ITRI HRC QP: 106 instead of 202 per solve on average).
+#
+# ``max_iter`` is an iteration budget, not a convergence criterion: OSQP either converges within
+# a few hundred warm-started iterations or stalls for thousands on problems whose active rows are
+# nearly parallel (a master robot sweeping across the arm). Those stalls used to run to 10 000
+# iterations (~0.1 s on the two-link robot), return an unconverged iterate and send the robot
+# into its brake fallback although the QP was feasible. Past the budget the same problem data go
+# to Clarabel (an interior-point solver, shipped with CVXPY), whose iteration count does not
+# depend on the conditioning of the active set: see :meth:`CompiledOSQP.solve`.
 OSQP_SETTINGS: dict[str, float | int | bool] = {
     "eps_abs": 1e-4,
     "eps_rel": 1e-4,
-    "max_iter": 10000,
+    "max_iter": 1000,
     "polishing": True,
+    # OSQP 1.x also waits for a small duality gap before it stops (check_dualgap, on by
+    # default). Polishing and the verification of every plan make that test redundant; without
+    # it the median ADMM iterations per replan about halve (two_link_hrc QP 412 -> 188, itri_hrc
+    # QP 100 -> 50) with the same goals and max SI on the 8 candidate-1 runs of the matrix.
+    "check_dualgap": False,
 }
+# Clarabel's own tolerances are 1e-8; 1e-7 on feasibility and gap is ample for a plan that is
+# verified on the true SI and rolled out exactly afterwards, and saves a few IPM iterations.
+CLARABEL_TOL = 1e-7
 
 
 def discrete_model(n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -79,6 +97,9 @@ class QPProblem:
         soft_penalty: if given, the safety rows become G z ≤ h + σ, σ ≥ 0 with the exact L1
             penalty ``soft_penalty``·Σσ: the problem is always feasible and its solution
             violates the rows as little as it can (the evasive fallback when (4.37) has none).
+        lookahead_rows: rows G_T q_(N) ≤ h_T + σ_T on the last planned position, soft with the
+            L1 price LOOKAHEAD_PENALTY·Σσ_T (planner.decision: the distance the robot, parked
+            there, would keep from the agents extrapolated past the horizon). 0: none.
     """
 
     def __init__(
@@ -92,11 +113,13 @@ class QPProblem:
         weights: QPWeights,
         soft_penalty: float | None = None,
         q_only: int = 0,
+        lookahead_rows: int = 0,
     ) -> None:
         if not 0 <= q_only <= capacity:
             raise ValueError(f"q_only = {q_only} must lie in [0, capacity = {capacity}]")
         self.n, self.m, self.N, self.dt, self.capacity = n, m, N, dt, capacity
         self.q_only = q_only
+        self.lookahead_rows = lookahead_rows
         self.weights = weights
         A, B = discrete_model(n, dt)
         Bw = B / dt  # z_(k+1) = A_d z_(k) + (B_d / Δt) w_(k)
@@ -173,6 +196,16 @@ class QPProblem:
             self.relax_cost >= 0,
             self.relax_cost <= RELAX_SCALE,
         ]
+        if lookahead_rows:
+            p["G_T"] = cp.Parameter((lookahead_rows, n), name="G_T")
+            p["h_T"] = cp.Parameter(lookahead_rows, name="h_T")
+            # σ_T = σ_T,cost / LOOKAHEAD_PENALTY, its cost at unit price (as for ρ above)
+            sigma_t = cp.Variable(lookahead_rows, name="lookahead_cost")
+            constraints += [
+                p["G_T"] @ z[N - 1, :n] <= p["h_T"] + sigma_t / LOOKAHEAD_PENALTY,
+                sigma_t >= 0,
+            ]
+            cost += cp.sum(sigma_t)
         if soft_penalty is None:
             constraints.append(g_z <= p["h"])  # (4.20)
         else:
@@ -211,6 +244,11 @@ class QPProblem:
         """2 N N_j (Table 4.1)."""
         return 2 * self.N * self.n
 
+    def compile(self) -> None:
+        """Canonicalise now (CVXPY, tens of ms) rather than inside the first solve."""
+        if self._compiled is None:
+            self._compiled = CompiledOSQP(self.problem, OSQP_SETTINGS)
+
     def solve(self, *, fast: bool = True, time_limit: float | None = None) -> str:
         """Solve with OSQP, warm-started from the previous solution; returns a CVXPY status.
 
@@ -221,14 +259,19 @@ class QPProblem:
         ``user_limit``, the last iterate kept for the caller to verify).
         """
         if fast:
-            if self._compiled is None:
-                self._compiled = CompiledOSQP(self.problem, OSQP_SETTINGS)
+            self.compile()
+            assert self._compiled is not None
             return self._compiled.solve(time_limit)
         try:
             self.problem.solve(solver=cp.OSQP, warm_start=True, **OSQP_SETTINGS)
         except cp.error.SolverError:
             return "solver_error"
         return str(self.problem.status)
+
+    def set_lookahead_rows(self, G: np.ndarray, h: np.ndarray) -> None:
+        """Write the look-ahead block G_T (lookahead_rows, n), h_T (lookahead_rows,)."""
+        self.params["G_T"].save_value(np.ascontiguousarray(G, dtype=float))
+        self.params["h_T"].save_value(np.ascontiguousarray(h, dtype=float))
 
     def set_safety_rows(
         self, G: np.ndarray, h: np.ndarray, backoff: np.ndarray | None = None
@@ -258,6 +301,16 @@ _STATUS = {
     "dual infeasible inaccurate": "unbounded_inaccurate",
     "maximum iterations reached": "user_limit",
     "run time limit reached": "user_limit",
+}
+
+
+_CLARABEL_STATUS = {
+    "Solved": "optimal",
+    "AlmostSolved": "optimal_inaccurate",
+    "PrimalInfeasible": "infeasible",
+    "AlmostPrimalInfeasible": "infeasible_inaccurate",
+    "MaxIterations": "user_limit",
+    "MaxTime": "user_limit",
 }
 
 
@@ -309,6 +362,8 @@ class CompiledOSQP:
         self.settings = settings
         self.solver: osqp.OSQP | None = None
         self.last_iterations = 0
+        self.last_solver = "osqp"  # or "clarabel": which solver produced the last answer
+        self.backup_solves = 0  # Clarabel solves so far
         self._time_limit = 0.0  # OSQP's time_limit setting now in force (0: none)
 
     def _vector(self) -> np.ndarray:
@@ -339,12 +394,17 @@ class CompiledOSQP:
 
     def solve(self, time_limit: float | None = None) -> str:
         """Update OSQP with the current parameter values and solve (``time_limit`` in s; None
-        or 0: none)."""
+        or 0: none).
+
+        When OSQP ends without converging (its iteration budget spent, or "solved inaccurate")
+        and time is left, the same data are solved by Clarabel, and OSQP is warm-started from
+        that solution for the next replan. OSQP's infeasibility certificates are trusted.
+        """
+        t_start = time.perf_counter()
         P, q, A, lower, upper = self.problem_data()
         finite = np.isfinite(q).all() and np.isfinite(A.data).all()
         if not finite or np.isnan(lower).any() or np.isnan(upper).any():
-            for var in self.variables:
-                var.value = None
+            self._write(None)
             return "solver_error"  # never hand non-finite data to OSQP
         if self.solver is None:
             solver = osqp.OSQP()
@@ -362,14 +422,61 @@ class CompiledOSQP:
             # back to Python (KeyboardInterrupt in the main thread), whichever thread solved
             signal.raise_signal(signal.SIGINT)
         self.last_iterations = int(res.info.iter)
+        self.last_solver = "osqp"
         status = _STATUS.get(res.info.status, "solver_error")
+        x = res.x if np.all(np.isfinite(res.x)) else None
+        left = None if not limit else limit - (time.perf_counter() - t_start)
+        if status in ("optimal_inaccurate", "user_limit", "solver_error") and (
+            left is None or left > 0
+        ):
+            backup = self._clarabel(P, q, A, upper, left)
+            if backup is not None:
+                status, x, y = backup
+                self.last_solver = "clarabel"
+                self.backup_solves += 1
+                if x is not None:
+                    self.solver.warm_start(x=x, y=y)
         # An unconverged iterate is still returned: the caller verifies every candidate plan
         # on the true SI and the bounds, so a usable iterate is not thrown away.
-        if status in ("optimal", "optimal_inaccurate", "user_limit") and np.all(np.isfinite(res.x)):
-            values = self.prog.split_solution(res.x)
-            for var in self.variables:
-                var.value = values[var.id]
-        else:
-            for var in self.variables:
-                var.value = None
+        usable = status in ("optimal", "optimal_inaccurate", "user_limit")
+        self._write(x if usable else None)
         return status
+
+    def _write(self, x: np.ndarray | None) -> None:
+        """Variable values from the solver's x (``None``: clear them)."""
+        values = None if x is None else self.prog.split_solution(x)
+        for var in self.variables:
+            var.value = None if values is None else values[var.id]
+
+    def _clarabel(
+        self,
+        P: sp.csc_matrix,
+        q: np.ndarray,
+        A: sp.csc_matrix,
+        upper: np.ndarray,
+        time_limit: float | None,
+    ) -> tuple[str, np.ndarray | None, np.ndarray | None] | None:
+        """The same QP by Clarabel: A x + s = u with s in {0}^n_eq × R₊^rest (OSQP's rows
+        l = u for the equalities, l = −∞ otherwise, as :meth:`problem_data` builds them).
+
+        Returns (status, x, y) with y OSQP's dual (Clarabel's z: both satisfy
+        P x + q + Aᵀy = 0), or ``None`` if Clarabel itself failed.
+        """
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.tol_feas = settings.tol_gap_abs = settings.tol_gap_rel = CLARABEL_TOL
+        if time_limit is not None:
+            settings.time_limit = max(time_limit, 1e-4)
+        cones = [
+            clarabel.ZeroConeT(self._n_eq),
+            clarabel.NonnegativeConeT(self._n_rows - self._n_eq),
+        ]
+        try:
+            sol = clarabel.DefaultSolver(P, q, A, upper, cones, settings).solve()
+        except Exception:  # a failed backup leaves OSQP's answer in place
+            return None
+        status = _CLARABEL_STATUS.get(str(sol.status), "solver_error")
+        x, y = np.asarray(sol.x, dtype=float), np.asarray(sol.z, dtype=float)
+        if status == "solver_error" or not np.all(np.isfinite(x)):
+            return None
+        return status, x, y

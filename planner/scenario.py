@@ -271,7 +271,7 @@ def _params(reader: _Reader, data: dict, N: int) -> tuple[dict[str, float], int]
     table = reader.table(data, "params")
     params: dict[str, float] = {}
     for key in table:
-        if key == "candidate":
+        if key in ("candidate", "lookahead_steps"):
             continue
         params[key] = reader.number(
             table,
@@ -287,6 +287,12 @@ def _params(reader: _Reader, data: dict, N: int) -> tuple[dict[str, float], int]
     if candidate not in (1, 2):
         raise reader.fail("params.candidate", f"must be 1 (3.14) or 2 (3.16), got {candidate}")
     params["k_p"] = params["k_p_factor"] * N / params["k_po"]
+    # steps past the horizon checked by the soft look-ahead rows (planner.decision); 0: none
+    params["lookahead_steps"] = reader.integer(
+        table, "lookahead_steps", "params.", default=0, positive=False
+    )
+    if params["lookahead_steps"] < 0:
+        raise reader.fail("params.lookahead_steps", "must be 0 (off) or a positive integer")
     return params, candidate
 
 

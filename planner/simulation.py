@@ -41,6 +41,9 @@ class RunOptions:
     # Real time: every replan ends within T_c·Δt (planner.decision.PlannerConfig.deadline_s),
     # as in the browser demo. Off for deterministic headless runs.
     realtime: bool = False
+    # Control steps past the horizon the soft look-ahead rows check (None: the scenario's
+    # params.lookahead_steps; 0: the dissertation's horizon only).
+    lookahead: int | None = None
 
 
 @dataclass
@@ -88,6 +91,9 @@ def planner_config(scenario: Scenario, options: RunOptions) -> PlannerConfig:
         safety=safety,
         formulation=options.formulation,
         deadline_s=scenario.Tc * scenario.dt if options.realtime else None,
+        lookahead_steps=int(
+            p["lookahead_steps"] if options.lookahead is None else options.lookahead
+        ),
     )
 
 

@@ -74,7 +74,17 @@ def header(name: str, description: str, robot: str, Tc: int, N: int, max_steps: 
     )
 
 
-def params_block(factor: float, k_po: float, k_pns: float, table: str) -> str:
+# Soft look-ahead rows (planner.decision.DecisionMaker._lookahead_rows), in control steps past the
+# horizon. Only two_link_rrc uses them: its slave (joints at most 1.2 / 1.28 rad/s) cannot get out
+# of the way of the master (0.33 m/s) once a 0.16 s plan has led it into the master's sweep, and
+# with candidate 2 it was trapped (QP, max SI 2.37). Measured on the other scenarios (QP,
+# candidate 1, lookahead = N): itri_rrc reached its goal sooner (494 instead of 584 steps) but
+# with jerk up to 3578 rad/s³ instead of 783 and 3 fallbacks; itri_hrc came to SI 1.0094 on the
+# ground truth (the 0.12 s extrapolation of a human past the horizon is not a prediction).
+LOOKAHEAD_HELP = "soft look-ahead rows: steps past the horizon (0 = the thesis's horizon only)"
+
+
+def params_block(factor: float, k_po: float, k_pns: float, table: str, lookahead: int = 0) -> str:
     return (
         f"\n[params]  # {table}\n"
         + kv("k_dsi", 1.0, "1/S_ad with S_ad = 1 (3.15)")
@@ -90,6 +100,7 @@ def params_block(factor: float, k_po: float, k_pns: float, table: str) -> str:
             "terminal k_v*|qd_N|^2, not in (4.10a): lets a redundant arm come to rest (0 = thesis)",
         )
         + kv("epsilon", 0.5, "trust bound of the QP approximation (4.37)")
+        + kv("lookahead_steps", lookahead, LOOKAHEAD_HELP)
         + kv("candidate", 1, "overall safety index (3.14); chapter 5 uses candidate 1")
     )
 
@@ -226,7 +237,7 @@ def two_link_rrc() -> str:
         N=16,
         max_steps=800,
     )
-    text += params_block(**PARAMS_TWO_LINK, table="Table 5.1 (two-link planar robot)")
+    text += params_block(**PARAMS_TWO_LINK, table="Table 5.1 (two-link planar robot)", lookahead=16)
     block, _ = pose_block("start", robot, np.array([0.4, 0.3]), np.array([0.3, 0.8]), comment="S")
     text += block
     block, _ = pose_block("goal", robot, np.array([0.4, -0.3]), np.array([-0.9, 0.8]), comment="E")

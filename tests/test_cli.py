@@ -214,6 +214,7 @@ ARGPARSE_CASES = [
     Case("steps-negative", args("run", "two_link_hrc", "--steps", "-3", names=("--steps",))),
     Case("steps-text", args("run", "two_link_hrc", "--steps", "many", names=("--steps",))),
     Case("candidate-3", args("run", "two_link_hrc", "--candidate", "3", names=("--candidate",))),
+    Case("lookahead-neg", args("run", "two_link_hrc", "--lookahead", "-1", names=("--lookahead",))),
     Case("formulation", args("run", "two_link_hrc", "--formulation", "lp", names=("--formul",))),
     Case("no-scenario", args("run", names=("scenario",))),
     Case("serve-port", args("serve", "--port", "70000", names=("--port",))),

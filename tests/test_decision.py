@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from planner.agents import AgentPrediction
-from planner.decision import BOUND_INSET, DecisionMaker, rollout, saturate_velocity
+from planner.decision import BOUND_INSET, DecisionMaker, rollout, saturate_inputs
 from planner.safety import SafetyParams, evaluate
 from planner.scenario import load_scenario
 from planner.simulation import RunOptions, Simulation, planner_config
@@ -161,14 +161,14 @@ def test_unavoidable_violation_brakes_within_limits() -> None:
     assert speeds[-1] <= speeds[0] + 1e-9  # it slows down instead of pressing on
 
 
-def test_saturate_velocity_keeps_limits_and_changes_only_what_it_must() -> None:
+def test_saturate_inputs_keeps_limits_and_changes_only_what_it_must() -> None:
     rng = np.random.default_rng(3)
     n, N, dt = 3, 12, 0.01
     qd_limit, acc_limit = np.array([1.0, 0.5, 2.0]), np.array([60.0, 30.0, 24.0])
     for _ in range(200):
         z0 = np.concatenate([np.zeros(n), rng.uniform(-1.0, 1.0, n) * qd_limit])
         u = rng.normal(0.0, 40.0, (N, n))
-        out = saturate_velocity(z0, u, dt, qd_limit, acc_limit)
+        out = saturate_inputs(z0, u, dt, qd_limit, acc_limit)
         assert np.all(np.abs(out) <= acc_limit + 1e-12)
         # brute force: integrate step by step, compare with the clipped reference
         qd = z0[n:].copy()
@@ -182,7 +182,7 @@ def test_saturate_velocity_keeps_limits_and_changes_only_what_it_must() -> None:
             assert np.all(np.abs(qd) <= qd_limit + 1e-12)
     # a start beyond the limit (cannot happen in a run) comes back to it as fast as allowed
     z0 = np.concatenate([np.zeros(n), 3.0 * qd_limit])
-    out = saturate_velocity(z0, np.zeros((N, n)), dt, qd_limit, acc_limit)
+    out = saturate_inputs(z0, np.zeros((N, n)), dt, qd_limit, acc_limit)
     qd1 = z0[n:] + dt * out[0]
     assert np.allclose(qd1, np.maximum(qd_limit, z0[n:] - dt * acc_limit))
 
@@ -225,3 +225,61 @@ def test_a_spent_deadline_ends_the_replan_with_a_verified_plan_or_a_fallback() -
     plain = Simulation(scenario, RunOptions(formulation="qp"))
     plain.run(20)
     assert not any(r["deadline_hit"] for r in plain.log.replans)
+
+
+@pytest.mark.parametrize("candidate", [1, 2])
+def test_lookahead_rows_linearise_the_parked_robot_against_the_nearest_agents(
+    candidate: int,
+) -> None:
+    """Each look-ahead row is (4.20a)/(4.20b) in the scaled form for the robot at rest at
+    q_N^0 against one agent moved on at its step-N velocity: gradient by central differences of
+    the nonlinear rows, constant term from their value, and the agents kept per (sample, link)
+    are the nearest ones, by brute force over all of them."""
+    from planner.decision import LOOKAHEAD_AGENTS, _momentum_bound
+
+    scenario = load_scenario("two_link_hrc")  # 8 agent ellipsoids: the selection matters
+    sim = Simulation(scenario, RunOptions(formulation="qp", candidate=candidate, lookahead=16))
+    for _ in range(90):  # the left hand is on its way towards the robot
+        sim.step()
+    dm: DecisionMaker = sim.decision
+    cfg, sp, robot, pred = dm.config, dm.config.safety, sim.robot, sim.prediction
+    n, N, S = robot.n, cfg.N, cfg.lookahead_samples
+    z_lin = dm.linearization_point(sim.z)
+    G, h = dm._lookahead_rows(z_lin, pred)
+    q0 = z_lin[N - 1, :n]
+    b_d, b_m = dm._scaled_bounds(1, 1)[0]
+
+    def rows(q: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(−d², p − c_msi, d²) of every (link, agent) pair, robot at rest at q."""
+        t_s = cfg.dt * cfg.lookahead_steps * (s + 1) / S
+        centers = pred.centers[N - 1] + t_s * pred.velocities[N - 1]
+        state = robot.link_state(q, np.zeros(n))
+        terms = evaluate(
+            robot, state, centers, pred.matrices[N - 1], pred.velocities[N - 1], sp
+        )  # fmt: skip
+        return -terms.d2, terms.p - _momentum_bound(terms.d2, sp)[0], terms.d2
+
+    k = min(LOOKAHEAD_AGENTS, pred.centers.shape[1])
+    expected: list[list[tuple[np.ndarray, float]]] = [[], []]  # distance rows, momentum rows
+    eps = 1e-6
+    for s in range(S):
+        values = rows(q0, s)
+        for j in range(robot.n_ell):
+            nearest = sorted(range(pred.centers.shape[1]), key=lambda i: values[2][j, i])[:k]
+            for i in nearest:
+                for kind, bound in ((0, b_d), (1, b_m)):
+                    grad = np.array(
+                        [
+                            (rows(q0 + eps * e, s)[kind][j, i] - rows(q0 - eps * e, s)[kind][j, i])
+                            / (2 * eps)
+                            for e in np.eye(n)
+                        ]
+                    )
+                    norm = np.linalg.norm(grad)
+                    rhs = (bound - values[kind][j, i] + grad @ q0) / norm
+                    expected[kind].append((grad / norm, rhs))
+    G_ref = np.array([g for part in expected for g, _ in part])
+    h_ref = np.array([r for part in expected for _, r in part])
+    assert G.shape == (dm.n_lookahead, n) == G_ref.shape
+    np.testing.assert_allclose(G, G_ref, atol=1e-5)
+    np.testing.assert_allclose(h, h_ref, atol=1e-5)

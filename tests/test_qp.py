@@ -162,3 +162,38 @@ def test_a_ctrl_c_that_osqp_trapped_reaches_python(monkeypatch: pytest.MonkeyPat
     monkeypatch.setattr(solver, "solve", interrupted)
     with pytest.raises(KeyboardInterrupt):
         qp.solve()
+
+
+def test_an_unconverged_osqp_solve_is_finished_by_clarabel(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Out of ADMM iterations, the fast path hands the same data to Clarabel: its answer is the
+    problem's optimum (CVXPY's own Clarabel solve as reference), and OSQP, warm-started from it
+    (primal and dual), needs only its first termination check on the next solve."""
+    import planner.qp as qp_module
+
+    qp = _filled(np.random.default_rng(4))
+    qp.problem.solve(solver=cp.CLARABEL)
+    reference = qp.u.value.copy()
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "max_iter", 3)
+    assert qp.solve() == "optimal"
+    compiled = qp._compiled
+    assert compiled.last_iterations == 3 and compiled.last_solver == "clarabel"
+    assert compiled.backup_solves == 1
+    np.testing.assert_allclose(qp.u.value, reference, atol=1e-5)
+    compiled.solver.update_settings(max_iter=1000)
+    assert qp.solve() == "optimal"
+    assert compiled.last_solver == "osqp"
+    assert compiled.last_iterations <= 25  # OSQP's first check_termination interval
+    np.testing.assert_allclose(qp.u.value, reference, atol=1e-3)
+
+
+def test_osqp_infeasibility_is_not_second_guessed() -> None:
+    """A certificate of infeasibility from OSQP ends the solve: no Clarabel, no values."""
+    qp = _filled(np.random.default_rng(5))
+    G = np.zeros((N, CAP, 2 * n))
+    G[:, 0, 0] = 1.0  # q_1 ≤ −5 at every step, against |z| ≤ 1
+    h = np.full((N, CAP), PAD_RHS)
+    h[:, 0] = -5.0
+    qp.set_safety_rows(G, h)
+    assert qp.solve() == "infeasible"
+    assert qp._compiled.backup_solves == 0
+    assert qp.u.value is None

@@ -187,6 +187,8 @@ BAD = [
     (HRC, "k_u = 0.0025", "k_u = -1.0", "params.k_u: must be positive"),
     (HRC, "k_msi = 25.0", "k_msi = nan", "params.k_msi: must be finite"),
     (HRC, "candidate = 1", "candidate = 3", "params.candidate: must be 1"),
+    (HRC, "lookahead_steps = 0", "lookahead_steps = -2", "params.lookahead_steps: must be 0"),
+    (HRC, "lookahead_steps = 0", "lookahead_steps = 1.5", "params.lookahead_steps: must be an int"),
     (HRC, "max_steps = 800", "max_steps = 800\nhorizon = 3", "horizon: unknown key"),
     (HRC, "position = [0.4, 0.3]", "position = [0.4, nan]", "start.position: must be finite"),
     (HRC, "position = [0.4, 0.3]", "position = [0.4]", "start.position: must have shape 2"),

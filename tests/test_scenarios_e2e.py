@@ -63,11 +63,8 @@ def recomputed_si(doc: dict) -> np.ndarray:
     return np.maximum(k_dsi * dsi, k_msi * msi).reshape(len(q), -1).max(axis=1)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", SCENARIOS)
-def test_scenario_reaches_goal_safely_with_qps(name: str, tmp_path: Path) -> None:
-    out = tmp_path / name
-    assert main(["run", name, "--formulation", "qps", "--out", str(out)]) == 0
+def _assert_safe_run_to_goal(out: Path) -> None:
+    """Goal reached (1 cm, at rest), ground-truth SI ≤ S_a + 1e-3 at every step, limits kept."""
     doc = json.loads((out / "log.json").read_text())
     summary = doc["summary"]
     assert summary["reached_goal"], summary
@@ -84,6 +81,25 @@ def test_scenario_reaches_goal_safely_with_qps(name: str, tmp_path: Path) -> Non
     assert np.all(np.abs(qd) <= robot.qd_limit + 1e-9)
     assert np.all(np.abs(qdd) <= robot.acc_limit + 1e-9)
     assert (out / "summary.json").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_scenario_reaches_goal_safely_with_qps(name: str, tmp_path: Path) -> None:
+    out = tmp_path / name
+    assert main(["run", name, "--formulation", "qps", "--out", str(out)]) == 0
+    _assert_safe_run_to_goal(out)
+
+
+@pytest.mark.slow
+def test_the_slave_escapes_the_master_with_qp_candidate_2(tmp_path: Path) -> None:
+    """two_link_rrc, QP, candidate 2: the master sweeps across the slave's path faster than the
+    slave's joints can retreat once a 0.16 s plan has led it into the sweep (without the
+    scenario's look-ahead rows the QP turned infeasible for ~50 replans, SI up to 2.4)."""
+    out = tmp_path / "rrc_qp_c2"
+    args = ["run", "two_link_rrc", "--formulation", "qp", "--candidate", "2", "--out", str(out)]
+    assert main(args) == 0
+    _assert_safe_run_to_goal(out)
 
 
 def test_recomputed_si_agrees_with_the_planner_on_a_short_run(tmp_path: Path) -> None:
