@@ -53,6 +53,10 @@ class NLPDecisionMaker(DecisionMaker):
     def n_variables(self) -> int:
         return self.config.N * self.robot.n
 
+    def _evade(self, *args: object, **kwargs: object) -> None:
+        """No soft-constrained twin of (4.10): the NLP falls back to its previous plan or brakes."""
+        return None
+
     def _cost(self, U: np.ndarray, z0: np.ndarray, u_prev: np.ndarray) -> tuple[float, np.ndarray]:
         cfg, n, N = self.config, self.robot.n, self.config.N
         w, g = cfg.weights, self.goal

@@ -283,3 +283,17 @@ def test_lookahead_rows_linearise_the_parked_robot_against_the_nearest_agents(
     assert G.shape == (dm.n_lookahead, n) == G_ref.shape
     np.testing.assert_allclose(G, G_ref, atol=1e-5)
     np.testing.assert_allclose(h, h_ref, atol=1e-5)
+
+
+def test_the_nlp_falls_back_without_a_soft_twin() -> None:
+    """(4.10) has no soft-constrained twin: its fallback keeps the previous plan or brakes
+    (regression: the inherited evade step looked for the QP's soft twin and raised)."""
+    sim = _sim("two_link_hrc", "nlp")
+    sim.step()
+    dm = sim.decision
+    z, _u, worst, kind = dm._fallback(sim.z, sim.prediction)
+    assert kind in ("kept_previous", "brake")
+    assert z.shape == (sim.config.N, 2 * sim.robot.n) and np.isfinite(worst)
+    dm.prev = None  # nothing to keep: it brakes
+    z, _u, worst, kind = dm._fallback(sim.z, sim.prediction)
+    assert kind == "brake"
