@@ -7,8 +7,10 @@ the goal and the time of a replan (mean and p99 of ``time_s``, mean ``linearize_
 ``solve_s``, the ratio of p99 to the real-time budget T_c·Δt). Beside each row stand the
 dissertation's figures of Tables 5.2 and 5.4 (:data:`DISSERTATION`, hard-coded from the text).
 
-Every ``osqp.OSQP.solve`` call during a run is timed, which gives per replan the time OSQP itself
-needed; the *floor* of a scenario/formulation is mean(``linearize_s``) + mean(bare OSQP time),
+Every ``osqp.OSQP.solve`` call during a run is timed, and so is every Clarabel backup solve
+(:class:`planner.qp.CompiledOSQP` hands a QP that OSQP did not converge within its iteration
+budget to Clarabel), which gives per replan the time the bare solvers needed; the *floor* of a
+scenario/formulation is mean(``linearize_s``) + mean(bare solver time),
 and the ratio of the whole mean replan to that floor says how much the rest (CVXPY's parameter
 map, the verification passes, fallbacks, bookkeeping) costs.
 
@@ -164,23 +166,29 @@ class BenchConfig:
 # -- measuring one run ------------------------------------------------------------------------
 
 
-class OsqpTimer:
-    """Times every ``osqp.OSQP.solve`` call while active (class-level patch, restored on exit).
+class SolverTimer:
+    """Times every bare solver call while active: ``osqp.OSQP.solve`` and the Clarabel backup
+    (:meth:`planner.qp.CompiledOSQP._clarabel`), class-level patches restored on exit.
 
-    ``total`` is the accumulated wall-clock time of the bare solver calls and ``calls`` their
-    number; OSQP's own iteration counts are kept in ``iterations``.
+    ``total`` is the accumulated wall-clock time of those calls and ``calls`` the number of OSQP
+    solves; OSQP's own iteration counts are kept in ``iterations``, the Clarabel solves counted in
+    ``backups``.
     """
 
     def __init__(self) -> None:
         self.total = 0.0
         self.calls = 0
+        self.backups = 0
         self.iterations: list[int] = []
 
     @contextlib.contextmanager
-    def active(self) -> Iterator[OsqpTimer]:
+    def active(self) -> Iterator[SolverTimer]:
         import osqp
 
+        from planner.qp import CompiledOSQP
+
         original = osqp.OSQP.solve
+        original_backup = CompiledOSQP._clarabel
         timer = self
 
         def timed(solver: Any, *args: Any, **kwargs: Any) -> Any:
@@ -192,11 +200,20 @@ class OsqpTimer:
                 timer.iterations.append(int(result.info.iter))
             return result
 
+        def timed_backup(compiled: Any, *args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            result = original_backup(compiled, *args, **kwargs)
+            timer.total += time.perf_counter() - t0
+            timer.backups += 1
+            return result
+
         osqp.OSQP.solve = timed  # type: ignore[method-assign]
+        CompiledOSQP._clarabel = timed_backup  # type: ignore[method-assign]
         try:
             yield self
         finally:
             osqp.OSQP.solve = original  # type: ignore[method-assign]
+            CompiledOSQP._clarabel = original_backup  # type: ignore[method-assign]
 
 
 @dataclass
@@ -237,8 +254,9 @@ class CaseResult:
     p99_ms: float
     linearize_ms: float
     solve_ms: float
-    osqp_ms: float | None
+    solver_ms: float | None
     osqp_iters: float | None
+    backup_solves: int
     floor_ms: float | None
     fallbacks: int
     errors: int
@@ -256,7 +274,7 @@ class CaseResult:
 
     @property
     def floor_ratio(self) -> float | None:
-        """Whole mean replan over the floor (mean linearisation + mean bare OSQP)."""
+        """Whole mean replan over the floor (mean linearisation + mean bare solver time)."""
         if self.floor_ms is None or self.floor_ms <= 0:
             return None
         return self.mean_ms / self.floor_ms
@@ -314,7 +332,7 @@ def run_case(
     total = max_steps or scenario.max_steps
     osqp_per_replan: list[float] = []
     iters_per_replan: list[int] = []
-    timer = OsqpTimer()
+    timer = SolverTimer()
     best: Capture | None = None
     stop = "goal"
     spent = 0.0
@@ -344,7 +362,9 @@ def run_case(
                 break
         else:
             stop = "steps"
-    return _result(sim, scenario, formulation, osqp_per_replan, iters_per_replan, stop, best)
+    return _result(
+        sim, scenario, formulation, osqp_per_replan, iters_per_replan, stop, best, timer.backups
+    )
 
 
 def _plural(k: int, word: str) -> str:
@@ -359,6 +379,7 @@ def _result(
     iters_per_replan: list[int],
     stop: str,
     capture: Capture | None,
+    backups: int = 0,
 ) -> CaseResult:
     log = sim.log
     replans = log.replans
@@ -378,7 +399,7 @@ def _result(
     else:
         n_var, n_eq = int(decision.qp.n_variables), int(decision.qp.n_equalities)
     uses_osqp = formulation != "nlp"
-    osqp_ms = 1e3 * float(np.mean(osqp_t)) if uses_osqp and osqp_t else None
+    solver_ms = 1e3 * float(np.mean(osqp_t)) if uses_osqp and osqp_t else None
     n_steps = len(log.steps)
     coverage = {
         "goal": f"all {len(replans)} replans, to the goal",
@@ -407,9 +428,10 @@ def _result(
         p99_ms=float(np.percentile(times, 99)) if times.size else math.nan,
         linearize_ms=float(lin.mean()) if lin.size else math.nan,
         solve_ms=float(ms("solve_s", timed).mean()) if timed else math.nan,
-        osqp_ms=osqp_ms,
+        solver_ms=solver_ms,
         osqp_iters=float(np.mean(iters)) if uses_osqp and iters else None,
-        floor_ms=(float(lin.mean()) + osqp_ms) if osqp_ms is not None else None,
+        backup_solves=backups,
+        floor_ms=(float(lin.mean()) + solver_ms) if solver_ms is not None else None,
         fallbacks=int(sum(r["fallback"] is not None for r in replans)),
         errors=int(sum(str(r["status"]).startswith("error") for r in replans)),
         max_si=float(max((s.si for s in log.steps), default=0.0)),
@@ -489,16 +511,18 @@ def bench_overhead(cap: Capture, reps: int) -> dict[str, Any]:
     by_name = {p.name(): p for p in qp.problem.parameters()}
     for name, value in cap.values.items():
         by_name[name].value = value
-    timer = OsqpTimer()
+    timer = SolverTimer()
     with timer.active():
         status = qp.solve(fast=True)  # compile + OSQP setup + a cold solve
     cold_iters = timer.iterations[-1] if timer.iterations else None
     u_fast = None if qp.u.value is None else np.array(qp.u.value)
     qp.solve(fast=False)  # CVXPY's own compile, not timed
-    u_plain = None if qp.u.value is None else np.array(qp.u.value)
     compiled = qp._compiled
     assert compiled is not None and compiled.solver is not None
     t_plain = _median_ms(lambda: qp.solve(fast=False), max(reps // 10, 3), warmup=1)
+    # after those warm-started repetitions CVXPY's own OSQP has converged too (a cold solve may
+    # stop at the iteration budget, where the fast path hands over to Clarabel)
+    u_plain = None if qp.u.value is None else np.array(qp.u.value)
     t_fast = _median_ms(lambda: qp.solve(fast=True), reps)
     t_bare = _median_ms(lambda: compiled.solver.solve(raise_error=False), reps)
     warm = compiled.solver.solve(raise_error=False)
@@ -656,8 +680,9 @@ CSV_COLUMNS = (
     "p99_budget",
     "linearize_ms",
     "solve_ms",
-    "osqp_ms",
+    "solver_ms",
     "osqp_iters",
+    "backup_solves",
     "floor_ms",
     "floor_ratio",
     "fallbacks",
@@ -685,8 +710,9 @@ TABLE_COLUMNS = (
     "p99 / T_c·Δt",
     "linearize ms (thesis Taylor)",
     "solve ms",
-    "OSQP ms",
+    "solver ms",
     "OSQP iters",
+    "Clarabel solves",
     "floor ms",
     "mean / floor",
     "first ms",
@@ -752,8 +778,9 @@ def table_rows(report: BenchReport) -> list[list[str]]:
                     _num(1e3 * t.taylor_s, 1) if t and t.taylor_s is not None else "–",
                 ),
                 _num(c.solve_ms),
-                _num(c.osqp_ms),
+                _num(c.solver_ms),
                 _num(c.osqp_iters, 0),
+                str(c.backup_solves) if c.formulation != "nlp" else "–",
                 _num(c.floor_ms),
                 _num(c.floor_ratio),
                 _num(c.first_ms, 0),
@@ -806,7 +833,7 @@ def targets(report: BenchReport) -> list[tuple[str, bool | None, str]]:
         r, c = max(ratios, key=lambda rc: rc[0])
         out.append(
             (
-                "whole mean replan ≤ 2× floor (mean linearize + bare OSQP)",
+                "whole mean replan ≤ 2× floor (mean linearize + bare OSQP/Clarabel)",
                 not over,
                 f"worst {c.scenario} {c.formulation.upper()} {r:.2f}×"
                 + (f"; over: {', '.join(over)}" if over else ""),
@@ -838,9 +865,10 @@ def render_markdown(report: BenchReport) -> str:
         "(NLP: its nonlinear safety constraints, besides linear state bounds); NLP has no "
         "equalities (states eliminated through the dynamics) and N·N_j variables. "
         "T_c·Δt = the real-time budget (30 ms with a human, 10 ms with a master robot). "
-        "*OSQP ms* / *OSQP iters* = time inside `osqp.OSQP.solve` and ADMM iterations per "
-        "replan (all passes and fallbacks); "
-        "*floor* = mean linearize + OSQP ms; *mean / floor* = whole mean replan over it. "
+        "*solver ms* = time inside `osqp.OSQP.solve` and the Clarabel backup solves per replan, "
+        "*OSQP iters* = ADMM iterations per replan (all passes and fallbacks), *Clarabel "
+        "solves* = backup solves in the whole run (OSQP out of its iteration budget); "
+        "*floor* = mean linearize + solver ms; *mean / floor* = whole mean replan over it. "
         "*rt* rows: the same run with the real-time deadline T_c·Δt per replan (what is left "
         "of it bounds each OSQP solve; once it is spent no further verification pass or "
         "evasive solve starts, the best verified plan or a fallback is taken); *deadline hits* "
@@ -890,7 +918,8 @@ def render_markdown(report: BenchReport) -> str:
                 ],
             ),
             "",
-            f"max |u_fast − u_plain| = {o['max_du']:.1e} rad/s² (cold solutions).",
+            f"max |u_fast − u_plain| = {o['max_du']:.1e} rad/s² (the fast path's first solve "
+            "against CVXPY's own, warm-started).",
         ]
     parts += ["", "## Targets", ""]
     for what, met, figure in targets(report):

@@ -40,14 +40,15 @@ LOOKAHEAD_PENALTY = 1e3
 # iterations (~0.1 s on the two-link robot), return an unconverged iterate and send the robot
 # into its brake fallback although the QP was feasible. Past the budget the same problem data go
 # to Clarabel (an interior-point solver, shipped with CVXPY), whose 10-20 iterations do not
-# depend on the conditioning of the active set: see :meth:`CompiledOSQP.solve`. 200 ADMM
-# iterations cost about one Clarabel solve on both robots (measured: two-link ~2 ms at ~10 µs per
-# iteration, ITRI ~7.5 ms at ~35 µs), so a stalled solve costs at most about two interior-point
-# solves; over the 16 runs of the scenario matrix 200 and 1000 gave the same goals and max SI.
+# depend on the conditioning of the active set: see :meth:`CompiledOSQP.solve`. One Clarabel
+# solve costs about 300 ADMM iterations on every problem shape here (measured on captured QPs:
+# 295 two_link_rrc, 342 two_link_hrc, 329 itri_rrc, 320 itri_hrc QPS, 443 itri_hrc QP), so with
+# a budget of 300 a stalled solve costs at most about two interior-point solves. Over the 16 runs
+# of the scenario matrix budgets of 200, 300 and 1000 gave the same goals and max SI.
 OSQP_SETTINGS: dict[str, float | int | bool] = {
     "eps_abs": 1e-4,
     "eps_rel": 1e-4,
-    "max_iter": 200,
+    "max_iter": 300,
     "polishing": True,
     # OSQP 1.x also waits for a small duality gap before it stops (check_dualgap, on by
     # default). Polishing and the verification of every plan make that test redundant; without

@@ -51,12 +51,13 @@ def test_cases_have_sizes_and_sane_times(report: bench.BenchReport) -> None:
         assert c.budget_ms == pytest.approx(10.0)
         for value in (c.mean_ms, c.p99_ms, c.linearize_ms, c.solve_ms, c.first_ms):
             assert math.isfinite(value) and value > 0
-        assert c.osqp_ms is not None and c.osqp_ms > 0
-        assert c.floor_ms == pytest.approx(c.linearize_ms + c.osqp_ms)
+        assert c.solver_ms is not None and c.solver_ms > 0
+        assert c.floor_ms == pytest.approx(c.linearize_ms + c.solver_ms)
+        assert c.backup_solves >= 0
         assert c.floor_ratio is not None and c.floor_ratio > 0
         assert c.osqp_iters is not None and c.osqp_iters >= 1
         assert c.errors == 0
-    assert nlp.osqp_ms is None and nlp.floor_ms is None
+    assert nlp.solver_ms is None and nlp.floor_ms is None
     for c in report.cases:
         assert c.thesis == bench.DISSERTATION["two_link_rrc"][c.formulation]
         assert c.deadline_hits == 0 or c.realtime
