@@ -59,6 +59,7 @@ OSQP_SETTINGS: dict[str, float | int | bool] = {
 # Clarabel's own tolerances are 1e-8; 1e-7 on feasibility and gap is ample for a plan that is
 # verified on the true SI and rolled out exactly afterwards, and saves a few IPM iterations.
 CLARABEL_TOL = 1e-7
+RETRY_MAX_ITER = 50  # OSQP's budget right after a solve that needed Clarabel
 
 
 def discrete_model(n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -369,6 +370,8 @@ class CompiledOSQP:
         self.last_solver = "osqp"  # or "clarabel": which solver produced the last answer
         self.backup_solves = 0  # Clarabel solves so far
         self._time_limit = 0.0  # OSQP's time_limit setting now in force (0: none)
+        self._max_iter = int(settings["max_iter"])  # OSQP's max_iter now in force
+        self._stalled = False  # the last solve needed the Clarabel backup
 
     def _vector(self) -> np.ndarray:
         prog = self.prog
@@ -420,6 +423,13 @@ class CompiledOSQP:
         if limit != self._time_limit:
             self.solver.update_settings(time_limit=limit)
             self._time_limit = limit
+        # Stalls come in runs (a master robot sweeping across the arm for a few tenths of a
+        # second): after a solve that needed the backup OSQP only gets RETRY_MAX_ITER, enough
+        # to converge from a good warm start, before Clarabel takes over again.
+        budget = RETRY_MAX_ITER if self._stalled else int(self.settings["max_iter"])
+        if budget != self._max_iter:
+            self.solver.update_settings(max_iter=budget)
+            self._max_iter = budget
         res = self.solver.solve(raise_error=False)
         if res.info.status_val == osqp.SolverStatus.OSQP_SIGINT:
             # OSQP traps SIGINT while it iterates and only stops itself: hand the user's Ctrl+C
@@ -427,6 +437,8 @@ class CompiledOSQP:
             signal.raise_signal(signal.SIGINT)
         self.last_iterations = int(res.info.iter)
         self.last_solver = "osqp"
+        if res.info.status in ("solved", "primal infeasible"):
+            self._stalled = False
         status = _STATUS.get(res.info.status, "solver_error")
         x = res.x if np.all(np.isfinite(res.x)) else None
         left = None if not limit else limit - (time.perf_counter() - t_start)
@@ -434,6 +446,7 @@ class CompiledOSQP:
             left is None or left > 0
         ):
             backup = self._clarabel(P, q, A, upper, left)
+            self._stalled = backup is not None
             if backup is not None:
                 status, x, y = backup
                 self.last_solver = "clarabel"
