@@ -561,8 +561,12 @@ class DecisionMaker:
                 # the rows handed on from the last plan (section 4.6): the agents moved since
                 # that plan was made, and a row that became active would cost a second pass
                 self._select_from(g_lin, union=self.prev is not None)
+            qp_before = self.qp
             n_rows = self._fill_safety(c, grad, bound, z_lin)  # may grow (rebuild) the QPS block
-            if self.n_lookahead:
+            rebuilt = self.qp is not qp_before
+            if self.n_lookahead and (passes == 1 or rebuilt):
+                # soft guidance: linearised once per replan (later passes re-linearise only the
+                # hard rows, which the verification checks)
                 self.qp.set_lookahead_rows(*self._lookahead_rows(z_lin, pred))
             self._objective_params(z0, z_lin)
             p = self.qp.params

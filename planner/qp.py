@@ -13,6 +13,7 @@ fills unused rows with an inactive padding row (0 ≤ 1), so a varying selection
 
 from __future__ import annotations
 
+import math
 import signal
 import time
 from dataclasses import dataclass
@@ -372,6 +373,7 @@ class CompiledOSQP:
         self._time_limit = 0.0  # OSQP's time_limit setting now in force (0: none)
         self._max_iter = int(settings["max_iter"])  # OSQP's max_iter now in force
         self._stalled = False  # the last solve needed the Clarabel backup
+        self._ipm: clarabel.DefaultSolver | None = None  # the backup, set up at its first use
 
     def _vector(self) -> np.ndarray:
         prog = self.prog
@@ -482,15 +484,19 @@ class CompiledOSQP:
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         settings.tol_feas = settings.tol_gap_abs = settings.tol_gap_rel = CLARABEL_TOL
-        if time_limit is not None:
-            settings.time_limit = max(time_limit, 1e-4)
-        cones = [
-            clarabel.ZeroConeT(self._n_eq),
-            clarabel.NonnegativeConeT(self._n_rows - self._n_eq),
-        ]
+        settings.time_limit = max(time_limit, 1e-4) if time_limit is not None else math.inf
         try:
-            sol = clarabel.DefaultSolver(P, q, A, upper, cones, settings).solve()
+            if self._ipm is None:
+                cones = [
+                    clarabel.ZeroConeT(self._n_eq),
+                    clarabel.NonnegativeConeT(self._n_rows - self._n_eq),
+                ]
+                self._ipm = clarabel.DefaultSolver(P, q, A, upper, cones, settings)
+            else:  # same sparsity pattern every time: only the values (no new symbolic setup)
+                self._ipm.update(q=q, A=A, b=upper, settings=settings)
+            sol = self._ipm.solve()
         except Exception:  # a failed backup leaves OSQP's answer in place
+            self._ipm = None
             return None
         status = _CLARABEL_STATUS.get(str(sol.status), "solver_error")
         x, y = np.asarray(sol.x, dtype=float), np.asarray(sol.z, dtype=float)
