@@ -523,6 +523,13 @@ class DecisionMaker:
         tail = np.repeat(keep[-1:], len(self._margin) - len(keep), 0)
         self._margin = 0.5 * np.concatenate([keep, tail])
 
+    def _selection_mask(self) -> np.ndarray:
+        """(N, R) True for the rows now selected into the QPS block."""
+        mask = np.zeros((self.config.N, self.n_rows), dtype=bool)
+        for k, sel in enumerate(self._selected):
+            mask[k, sel] = True
+        return mask
+
     def _select_from(self, g: np.ndarray, *, union: bool = False) -> None:
         """Section 4.6: keep rows whose slack S_a − g is at most the threshold.
 
@@ -550,12 +557,15 @@ class DecisionMaker:
         best: tuple[np.ndarray, np.ndarray, float, np.ndarray] | None = None
         deadline = None if cfg.deadline_s is None else t_start + cfg.deadline_s
         late = False
+        rows: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         for passes in range(1, cfg.max_passes + 1):
             t0 = time.perf_counter()
             if deadline is not None and passes > 1 and t0 >= deadline - DEADLINE_RESERVE_S:
                 late, passes = True, passes - 1
                 break
-            c, grad, bound, g_lin = self._safety_rows(z_lin, pred)
+            if rows is None:  # (re-)linearise every candidate row around z_lin
+                rows = self._safety_rows(z_lin, pred)
+            c, grad, bound, g_lin = rows
             if cfg.formulation == "qps" and passes == 1:
                 # rows almost active at the linearisation point under the *new* prediction join
                 # the rows handed on from the last plan (section 4.6): the agents moved since
@@ -593,20 +603,29 @@ class DecisionMaker:
             if self.qp.u.value is None:
                 break
             z, u, worst, g = self._candidate(z0, np.asarray(self.qp.u.value), pred)
+            in_qp = self._selection_mask() if cfg.formulation == "qps" else None
             if cfg.formulation == "qps":
                 self._select_from(g, union=passes > 1 or worst > S_a + cfg.violation_tol)
             if best is None or worst < best[2]:
                 best = (z, u, worst, g)
             if worst <= S_a + cfg.violation_tol:
                 break
+            violated = g > S_a
+            if in_qp is not None and not np.any(violated & in_qp):
+                # QPS: only rows left out of the QP are violated, none of its own rows: add them
+                # (done above) and solve again around the same point; the linearisation of
+                # every row at z_lin is still valid, so it is reused.
+                if late:
+                    break
+                continue
             # Verification failed: back off the violated rows by their excess, re-linearise
             # around the new plan and halve the trust region (a trust-region SQP step).
-            violated = g > S_a
             c_new, _, bound_new = self._safety_rows_values(z, pred)
             excess = np.maximum(c_new - bound_new, 0.0)
             self._margin = np.where(violated, self._margin + 1.5 * excess, self._margin)
             z_lin = z
             eps *= 0.5
+            rows = None
             if late:
                 break
         result_z: np.ndarray
