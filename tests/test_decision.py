@@ -297,3 +297,38 @@ def test_the_nlp_falls_back_without_a_soft_twin() -> None:
     dm.prev = None  # nothing to keep: it brakes
     z, _u, worst, kind = dm._fallback(sim.z, sim.prediction)
     assert kind == "brake"
+
+
+def test_qps_adds_rows_it_left_out_without_relinearising(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A QPS plan that violates only rows outside its QP gets them added and is solved again
+    around the same linearisation: one linearisation for both passes, no back-off added."""
+    sim = Simulation(load_scenario("two_link_rrc"), RunOptions(formulation="qps", candidate=1))
+    dm: DecisionMaker = sim.decision
+    calls = {"rows": 0, "passes": []}
+    real_rows, real_candidate = dm._safety_rows, dm._candidate
+
+    def rows(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls["rows"] += 1
+        return real_rows(*args, **kwargs)
+
+    def candidate(z0, u, pred):  # type: ignore[no-untyped-def]
+        z, u_ok, worst, g = real_candidate(z0, u, pred)
+        violated, in_qp = g > dm.config.safety.S_a, dm._selection_mask()
+        calls["passes"].append((bool(np.any(violated & ~in_qp)), bool(np.any(violated & in_qp))))
+        return z, u_ok, worst, g
+
+    monkeypatch.setattr(dm, "_safety_rows", rows)
+    monkeypatch.setattr(dm, "_candidate", candidate)
+    seen = 0
+    for _ in range(400):
+        calls.update(rows=0, passes=[])
+        margin_before = dm._margin.copy()
+        sim.step()
+        result = sim.log.replans[-1]
+        outside_only = bool(calls["passes"]) and calls["passes"][0] == (True, False)
+        if result["passes"] == 2 and outside_only and result["fallback"] is None:
+            seen += 1
+            assert calls["rows"] == 1  # the pass-1 linearisation served pass 2
+            shifted = 0.5 * np.concatenate([margin_before[1:], margin_before[-1:]])
+            np.testing.assert_allclose(dm._margin, shifted)  # no back-off for left-out rows
+    assert seen >= 1
