@@ -209,6 +209,19 @@ def _momentum_bound(d2: np.ndarray, sp: SafetyParams) -> tuple[np.ndarray, np.nd
     return c, dc
 
 
+def _scaled_rows(
+    terms: Any, sp: SafetyParams, margin: np.ndarray | float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The scaled rows of (4.20a)/(4.20b) from terms evaluated with gradients: values
+    c_a = −d², c_b = p + margin − c_msi(d²) and their gradients with respect to z."""
+    # ∂d² from ∂(k_dsi/d²_e) = −k_dsi ∂d²/d²_e² (exact, also where d² is floored).
+    d2e = np.maximum(terms.d2, sp.d2_floor)
+    grad_d2 = -terms.grad_a * (d2e**2 / sp.k_dsi)[..., None]
+    c_msi, dc_dd2 = _momentum_bound(terms.d2, sp)
+    # terms.grad_p = momentum_gradient(...), from the same per-link rows
+    return -terms.d2, -grad_d2, terms.p - c_msi + margin, terms.grad_p - dc_dd2[..., None] * grad_d2
+
+
 def _momentum_margin(robot: Robot, pred: AgentPrediction, N: int) -> np.ndarray | float:
     """M_j Φ⁻¹(1 − α) σ_p of (6.44) per (k, j, i), or 0 without chance constraints."""
     if pred.momentum_margin is None:
@@ -355,14 +368,7 @@ class DecisionMaker:
                 [terms.grad_a.reshape(N, -1, 2 * n), terms.grad_b.reshape(N, -1, 2 * n)], axis=1
             )
             return c, grad, np.full_like(c, sp.S_a), g
-        # ∂d² from ∂(k_dsi/d²_e) = −k_dsi ∂d²/d²_e² (exact, also where d² is floored).
-        d2e = np.maximum(terms.d2, sp.d2_floor)
-        grad_d2 = -terms.grad_a * (d2e**2 / sp.k_dsi)[..., None]
-        grad_p = terms.grad_p  # = momentum_gradient(...), from the same per-link rows
-        c_msi, dc_dd2 = _momentum_bound(terms.d2, sp)
-        c_a, g_a = -terms.d2, -grad_d2
-        c_b = terms.p - c_msi + _momentum_margin(self.robot, pred, len(z_lin))
-        g_b = grad_p - dc_dd2[..., None] * grad_d2
+        c_a, g_a, c_b, g_b = _scaled_rows(terms, sp, _momentum_margin(self.robot, pred, N))
         c = np.concatenate([c_a.reshape(N, -1), c_b.reshape(N, -1)], axis=1)
         grad = np.concatenate([g_a.reshape(N, -1, 2 * n), g_b.reshape(N, -1, 2 * n)], axis=1)
         return c, grad, self._scaled_bounds(N, c_a[0].size), g
@@ -412,15 +418,11 @@ class DecisionMaker:
         q_end = np.broadcast_to(z_lin[N - 1, :n], (S, n))
         state = self.robot.link_state(q_end, np.zeros_like(q_end))
         terms = evaluate(self.robot, state, centers, P, vel, sp, gradients=True)
-        d2e = np.maximum(terms.d2, sp.d2_floor)  # (S, N_e, N_o)
-        grad_d2 = -terms.grad_a * (d2e**2 / sp.k_dsi)[..., None]
-        c_msi, dc_dd2 = _momentum_bound(terms.d2, sp)
-        margin = 0.0
-        if pred.momentum_margin is not None:
-            margin = self.robot.mass[None, :, None] * pred.momentum_margin[N - 1][None, None, :]
+        margin = _momentum_margin(self.robot, pred, N)
+        c_a, g_a, c_b, g_b = _scaled_rows(terms, sp, margin[N - 1] if np.ndim(margin) else margin)
         b = self._scaled_bounds(1, 1)[0]  # (distance, momentum) bounds with the back-off
-        c = np.stack([-terms.d2, terms.p - c_msi + margin])  # (2, S, N_e, N_o)
-        grad = np.stack([-grad_d2, terms.grad_p - dc_dd2[..., None] * grad_d2])[..., :n]
+        c = np.stack([c_a, c_b])  # (2, S, N_e, N_o)
+        grad = np.stack([g_a, g_b])[..., :n]
         k = min(self.n_agents, LOOKAHEAD_AGENTS)
         near = np.argsort(terms.d2, axis=-1)[..., :k]  # (S, N_e, k)
         c = np.take_along_axis(c, near[None], axis=-1).reshape(2, -1)
@@ -603,21 +605,21 @@ class DecisionMaker:
             if self.qp.u.value is None:
                 break
             z, u, worst, g = self._candidate(z0, np.asarray(self.qp.u.value), pred)
-            in_qp = self._selection_mask() if cfg.formulation == "qps" else None
-            if cfg.formulation == "qps":
-                self._select_from(g, union=passes > 1 or worst > S_a + cfg.violation_tol)
             if best is None or worst < best[2]:
                 best = (z, u, worst, g)
             if worst <= S_a + cfg.violation_tol:
                 break
             violated = g > S_a
-            if in_qp is not None and not np.any(violated & in_qp):
-                # QPS: only rows left out of the QP are violated, none of its own rows: add them
-                # (done above) and solve again around the same point; the linearisation of
-                # every row at z_lin is still valid, so it is reused.
-                if late:
-                    break
-                continue
+            if cfg.formulation == "qps":
+                left_out_only = not np.any(violated & self._selection_mask())
+                self._select_from(g, union=True)  # the violated and almost active rows join
+                if left_out_only:
+                    # only rows left out of the QP are violated, none of its own: solve again
+                    # with them around the same point (every row's linearisation at z_lin is
+                    # still valid and is reused)
+                    if late:
+                        break
+                    continue
             # Verification failed: back off the violated rows by their excess, re-linearise
             # around the new plan and halve the trust region (a trust-region SQP step).
             c_new, _, bound_new = self._safety_rows_values(z, pred)
@@ -661,8 +663,8 @@ class DecisionMaker:
     def _candidate(
         self, z0: np.ndarray, u: np.ndarray, pred: AgentPrediction
     ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-        """Exact states of inputs u (kept within the acceleration and velocity limits by
-        :func:`saturate_inputs`), the worst true SI row and g.
+        """Exact states of inputs u (kept within the acceleration, velocity and position limits
+        by :func:`saturate_inputs`), the worst true SI row and g.
 
         A plan leaving the state bounds counts as infinitely unsafe.
         """

@@ -9,6 +9,9 @@ Safety rows are stored per horizon step: step k has ``capacity`` rows G_k z_(k) 
 linearised (4.20a)/(4.20b) written as m_kjiᵀ z_(k) ≤ S_a − c_kji + m_kjiᵀ z_k^0. The full QP has
 capacity = 2 N_e N_o (every pair, both inequalities); QPS (section 4.6) keeps a smaller capacity and
 fills unused rows with an inactive padding row (0 ≤ 1), so a varying selection keeps one shape.
+
+A solve that OSQP does not converge within its iteration budget is finished by Clarabel, an
+interior-point solver, on the same problem data (:class:`CompiledOSQP`).
 """
 
 from __future__ import annotations
@@ -310,6 +313,7 @@ _STATUS = {
 }
 
 
+_USABLE = ("optimal", "optimal_inaccurate", "user_limit")  # statuses whose x is handed on
 _CLARABEL_STATUS = {
     "Solved": "optimal",
     "AlmostSolved": "optimal_inaccurate",
@@ -453,12 +457,11 @@ class CompiledOSQP:
                 status, x, y = backup
                 self.last_solver = "clarabel"
                 self.backup_solves += 1
-                if x is not None:
+                if status in _USABLE:
                     self.solver.warm_start(x=x, y=y)
         # An unconverged iterate is still returned: the caller verifies every candidate plan
         # on the true SI and the bounds, so a usable iterate is not thrown away.
-        usable = status in ("optimal", "optimal_inaccurate", "user_limit")
-        self._write(x if usable else None)
+        self._write(x if status in _USABLE else None)
         return status
 
     def _write(self, x: np.ndarray | None) -> None:
@@ -474,7 +477,7 @@ class CompiledOSQP:
         A: sp.csc_matrix,
         upper: np.ndarray,
         time_limit: float | None,
-    ) -> tuple[str, np.ndarray | None, np.ndarray | None] | None:
+    ) -> tuple[str, np.ndarray, np.ndarray] | None:
         """The same QP by Clarabel: A x + s = u with s in {0}^n_eq × R₊^rest (OSQP's rows
         l = u for the equalities, l = −∞ otherwise, as :meth:`problem_data` builds them).
 
