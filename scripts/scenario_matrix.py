@@ -2,8 +2,10 @@
 
     python scripts/scenario_matrix.py [--out runs/matrix] [--nlp]
 
-Writes ``matrix.md`` (and prints it): steps to goal, max SI (ground truth, as logged), max |jerk|,
-fallbacks, median replan time; with ``--nlp`` also NLP on two_link_hrc and the largest
+Writes ``matrix.md`` (and prints it): steps to goal, max SI (ground truth, as logged, and as
+recomputed independently from the logged states by the end-to-end tests' dense sampling of every
+agent surface, ``tests.test_scenarios_e2e.recomputed_si``), max |jerk|, fallbacks, median replan
+time; with ``--nlp`` also NLP on two_link_hrc and the largest
 end-effector path deviation between NLP, QP and QPS (candidate 1).
 """
 
@@ -11,11 +13,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from app.cli import main as cli
+
+# the independent recomputation of the SI lives with the end-to-end tests (not installed)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.test_scenarios_e2e import recomputed_si
 
 SCENARIOS = ["two_link_hrc", "two_link_rrc", "itri_hrc", "itri_rrc"]
 # Tables 5.2 and 5.4 (candidate 1): iterations to goal per formulation.
@@ -63,9 +70,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--nlp", action="store_true")
     args = parser.parse_args(argv)
     rows = [
-        "| scenario | formulation | candidate | steps to goal (thesis) | max SI | max abs jerk "
-        "(rad/s³) | fallbacks | replan median / p99 (ms) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| scenario | formulation | candidate | steps to goal (thesis) | max SI | max SI "
+        "(recomputed) | max abs jerk (rad/s³) | fallbacks | replan median / p99 (ms) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     docs: dict[tuple[str, str, int], dict] = {}
     for name in SCENARIOS:
@@ -78,7 +85,8 @@ def main(argv: list[str] | None = None) -> None:
                 steps = s["steps_to_goal"] if s["reached_goal"] else "not reached"
                 rows.append(
                     f"| {name} | {formulation.upper()} | {candidate} | {steps} ({thesis}) | "
-                    f"{s['max_si']:.4f} | {s['max_abs_jerk']:.0f} | {s['fallbacks']} | "
+                    f"{s['max_si']:.4f} | {recomputed_si(doc).max():.4f} | "
+                    f"{s['max_abs_jerk']:.0f} | {s['fallbacks']} | "
                     f"{1e3 * s['replan_time_median_s']:.1f} / {1e3 * s['replan_time_p99_s']:.1f} |"
                 )
     text = "\n".join(rows) + "\n"
