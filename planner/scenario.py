@@ -10,7 +10,9 @@ File layout (every number finite; see the four shipped files for complete exampl
     name, description, robot (a name in robots/ or a spec path, relative to the scenario's folder),
     dt, Tc (≤ N), N, max_steps
     [params]   k_dsi, k_msi, S_a, k_p_factor, k_po, k_pns, k_u, epsilon, candidate (1 | 2)
-               (k_p = k_p_factor · N / k_po; further numeric keys are passed through)
+               (k_p = k_p_factor · N / k_po; further numeric keys are passed through);
+               optional lookahead_steps (integer ≥ 0, default 0: the soft look-ahead rows of
+               planner.decision)
     [start], [goal]   position (m), q (n), optional normal and sliding (3-D robots, unit axes)
     [noise]    optional: sigma (m, default 0) and further numeric keys
     [agents]   kind = "human": model = "ellipsoids" ([[agents.ellipsoids]] name, radii, angle or
