@@ -439,7 +439,12 @@ def test_image_cmd_serves_passes_its_healthcheck_and_stops(
     probe = [a.replace(f":{cmd_port(image_cmd())}", f":{server.port}") for a in check]
     res = subprocess.run(probe, env=install.env, capture_output=True, text=True, timeout=10)
     assert res.returncode == 0, res.stderr
-    assert f":{server.port}" in server.output()  # the banner names the address
+    # the banner names the address; it follows the planner's setup, which may finish after the
+    # HTTP server already answers
+    deadline = time.monotonic() + START_TIMEOUT
+    while f":{server.port}" not in server.output() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert f":{server.port}" in server.output(), server.output()
     time.sleep(2.0)  # let it plan for a while
     assert server.proc.poll() is None, server.output()
     sig = stop_signal()
