@@ -63,7 +63,15 @@ OSQP_SETTINGS: dict[str, float | int | bool] = {
 # Clarabel's own tolerances are 1e-8; 1e-7 on feasibility and gap is ample for a plan that is
 # verified on the true SI and rolled out exactly afterwards, and saves a few IPM iterations.
 CLARABEL_TOL = 1e-7
-RETRY_MAX_ITER = 50  # OSQP's budget right after a solve that needed Clarabel
+RETRY_MAX_ITER = 50  # OSQP's budget when it is probed during a stall
+STALL_PROBE = 8  # during a stall OSQP is tried on every STALL_PROBE-th solve only
+
+
+def _difference_gram(N: int, n: int) -> sp.csc_matrix:
+    """DᵀD for the first differences of N stacked n-vectors with w_(−1) = 0: vec(w)ᵀ DᵀD vec(w)
+    = ‖w_(0)‖² + Σ_(k≥1) ‖w_(k) − w_(k−1)‖² (row-major vec)."""
+    D = sp.eye(N * n, format="csr") - sp.eye(N * n, k=-n, format="csr")
+    return sp.csc_matrix(D.T @ D)
 
 
 def discrete_model(n: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -136,7 +144,10 @@ class QPProblem:
         # The inputs are carried as velocity increments w_(k) = Δt u_(k) (rad/s, the scale of
         # q̇): the same problem, far better conditioned for OSQP than accelerations whose
         # dynamics coefficients are Δt²/2 = 5e-5. ``u`` is the expression w / Δt.
-        self.w = cp.Variable((N, n), name="w")
+        # one flat variable (row-major: w_(0), w_(1), …) so that the jerk term is a quadratic
+        # form on a variable itself, which CVXPY hands to OSQP's P without auxiliary rows
+        self.w_flat = cp.Variable(N * n, name="w")
+        self.w = cp.reshape(self.w_flat, (N, n), order="C")
         self.u = self.w / dt
         p = {
             "z0": cp.Parameter(2 * n, name="z0"),
@@ -165,8 +176,13 @@ class QPProblem:
             e_n = p["a_pn"] - p["a_pe"] + dt * ((p["B_pn"] - p["B_pe"]) @ qd_mid)  # (4.31)
             e_s = p["a_ps"] - p["a_pe"] + dt * ((p["B_ps"] - p["B_pe"]) @ qd_mid)  # (4.32)
             cost += weights.k_p * weights.k_pns * (cp.sum_squares(e_n) + cp.sum_squares(e_s))
-        jerk = cp.sum_squares(w[0] - dt * p["u_prev"]) + cp.sum_squares(w[1:] - w[:-1])
-        cost += (weights.k_u / dt**2) * jerk  # (4.12) with u = w / Δt
+        # (4.12) with u = w / Δt: Σ_k ‖w_(k) − w_(k−1)‖², w_(−1) = Δt u_(−1). Written as one
+        # constant quadratic form on vec(w) (plus the u_(−1) cross term, linear in w and in the
+        # parameter) so that CVXPY puts it straight into OSQP's P: as sum_squares of the
+        # differences it adds an auxiliary variable and an equality row per entry (84 of each
+        # on the ITRI arm), every ADMM iteration and every interior-point factorisation larger.
+        jerk = cp.quad_form(self.w_flat, _difference_gram(N, n)) - 2 * dt * (p["u_prev"] @ w[0])
+        cost += (weights.k_u / dt**2) * jerk  # + the constant ‖Δt u_(−1)‖², left out
         if weights.k_v > 0:
             cost += weights.k_v * cp.sum_squares(z[N - 1, n:])
 
@@ -377,6 +393,7 @@ class CompiledOSQP:
         self._time_limit = 0.0  # OSQP's time_limit setting now in force (0: none)
         self._max_iter = int(settings["max_iter"])  # OSQP's max_iter now in force
         self._stalled = False  # the last solve needed the Clarabel backup
+        self._stalled_solves = 0  # Clarabel solves since OSQP last converged
         self._ipm: clarabel.DefaultSolver | None = None  # the backup, set up at its first use
 
     def _vector(self) -> np.ndarray:
@@ -411,7 +428,9 @@ class CompiledOSQP:
 
         When OSQP ends without converging (its iteration budget spent, or "solved inaccurate")
         and time is left, the same data are solved by Clarabel, and OSQP is warm-started from
-        that solution for the next replan. OSQP's infeasibility certificates are trusted.
+        that solution. Until OSQP converges again (probed on every STALL_PROBE-th solve with
+        RETRY_MAX_ITER iterations) Clarabel solves directly. OSQP's infeasibility certificates
+        are trusted.
         """
         t_start = time.perf_counter()
         P, q, A, lower, upper = self.problem_data()
@@ -419,19 +438,54 @@ class CompiledOSQP:
         if not finite or np.isnan(lower).any() or np.isnan(upper).any():
             self._write(None)
             return "solver_error"  # never hand non-finite data to OSQP
+        limit = max(float(time_limit), 1e-6) if time_limit else 0.0
+        # Stalls come in runs (a master robot sweeping across the arm for a few tenths of a
+        # second): while they last, Clarabel solves directly and OSQP is only probed every
+        # STALL_PROBE-th solve, with RETRY_MAX_ITER iterations from Clarabel's last solution.
+        probe = not self._stalled or self._stalled_solves % STALL_PROBE == 0
+        status, x = "user_limit", None
+        self.last_iterations = 0
+        if probe:
+            status, x = self._osqp(P, q, A, lower, upper, limit)
+        left = None if not limit else limit - (time.perf_counter() - t_start)
+        if status in ("optimal_inaccurate", "user_limit", "solver_error") and (
+            left is None or left > 0
+        ):
+            backup = self._clarabel(P, q, A, upper, left)
+            if backup is not None:
+                status, x, y = backup
+                self.last_solver = "clarabel"
+                self.backup_solves += 1
+                self._stalled = True
+                self._stalled_solves += 1
+                if status in _USABLE and self.solver is not None:
+                    self.solver.warm_start(x=x, y=y)
+            elif not probe:  # no backup answer: OSQP after all
+                status, x = self._osqp(P, q, A, lower, upper, limit)
+        # An unconverged iterate is still returned: the caller verifies every candidate plan
+        # on the true SI and the bounds, so a usable iterate is not thrown away.
+        self._write(x if status in _USABLE else None)
+        return status
+
+    def _osqp(
+        self,
+        P: sp.csc_matrix,
+        q: np.ndarray,
+        A: sp.csc_matrix,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        limit: float,
+    ) -> tuple[str, np.ndarray | None]:
+        """OSQP on the current data, warm-started from its last solution: (status, x)."""
         if self.solver is None:
             solver = osqp.OSQP()
             solver.setup(P, q, A, lower, upper, verbose=False, **self.settings)
             self.solver = solver  # only once setup succeeded
         else:
             self.solver.update(q=q, l=lower, u=upper, Ax=A.data)
-        limit = max(float(time_limit), 1e-6) if time_limit else 0.0
         if limit != self._time_limit:
             self.solver.update_settings(time_limit=limit)
             self._time_limit = limit
-        # Stalls come in runs (a master robot sweeping across the arm for a few tenths of a
-        # second): after a solve that needed the backup OSQP only gets RETRY_MAX_ITER, enough
-        # to converge from a good warm start, before Clarabel takes over again.
         budget = RETRY_MAX_ITER if self._stalled else int(self.settings["max_iter"])
         if budget != self._max_iter:
             self.solver.update_settings(max_iter=budget)
@@ -444,25 +498,9 @@ class CompiledOSQP:
         self.last_iterations = int(res.info.iter)
         self.last_solver = "osqp"
         if res.info.status in ("solved", "primal infeasible"):
-            self._stalled = False
-        status = _STATUS.get(res.info.status, "solver_error")
+            self._stalled, self._stalled_solves = False, 0
         x = res.x if np.all(np.isfinite(res.x)) else None
-        left = None if not limit else limit - (time.perf_counter() - t_start)
-        if status in ("optimal_inaccurate", "user_limit", "solver_error") and (
-            left is None or left > 0
-        ):
-            backup = self._clarabel(P, q, A, upper, left)
-            self._stalled = backup is not None
-            if backup is not None:
-                status, x, y = backup
-                self.last_solver = "clarabel"
-                self.backup_solves += 1
-                if status in _USABLE:
-                    self.solver.warm_start(x=x, y=y)
-        # An unconverged iterate is still returned: the caller verifies every candidate plan
-        # on the true SI and the bounds, so a usable iterate is not thrown away.
-        self._write(x if status in _USABLE else None)
-        return status
+        return _STATUS.get(res.info.status, "solver_error"), x
 
     def _write(self, x: np.ndarray | None) -> None:
         """Variable values from the solver's x (``None``: clear them)."""
