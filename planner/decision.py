@@ -153,6 +153,15 @@ def saturate_inputs(
     n = u.shape[-1]
     out = np.clip(u, -acc_limit, acc_limit)
     q, qd = np.array(z0[:n], dtype=float), np.array(z0[n:], dtype=float)
+    # the usual case first, vectorised: a rollout that stays within every limit is left alone
+    qd_next = qd + dt * np.cumsum(out, axis=0)
+    qd_prev = np.vstack([qd, qd_next[:-1]])
+    q_next = q + np.cumsum(dt * qd_prev + 0.5 * dt**2 * out, axis=0)
+    inside = np.all(np.abs(qd_next) <= qd_limit)
+    if q_bounds is not None:
+        inside = inside and np.all((q_next >= q_bounds[0]) & (q_next <= q_bounds[1]))
+    if inside:
+        return out
     for k in range(len(out)):  # N ≤ 16 steps, each depending on the last
         lo, hi = (-qd_limit - qd) / dt, (qd_limit - qd) / dt
         if q_bounds is not None:

@@ -63,8 +63,7 @@ OSQP_SETTINGS: dict[str, float | int | bool] = {
 # Clarabel's own tolerances are 1e-8; 1e-7 on feasibility and gap is ample for a plan that is
 # verified on the true SI and rolled out exactly afterwards, and saves a few IPM iterations.
 CLARABEL_TOL = 1e-7
-RETRY_MAX_ITER = 50  # OSQP's budget when it is probed during a stall
-STALL_PROBE = 8  # during a stall OSQP is tried on every STALL_PROBE-th solve only
+RETRY_MAX_ITER = 50  # OSQP's budget right after a solve that needed Clarabel
 
 
 def _difference_gram(N: int, n: int) -> sp.csc_matrix:
@@ -393,7 +392,6 @@ class CompiledOSQP:
         self._time_limit = 0.0  # OSQP's time_limit setting now in force (0: none)
         self._max_iter = int(settings["max_iter"])  # OSQP's max_iter now in force
         self._stalled = False  # the last solve needed the Clarabel backup
-        self._stalled_solves = 0  # Clarabel solves since OSQP last converged
         self._ipm: clarabel.DefaultSolver | None = None  # the backup, set up at its first use
 
     def _vector(self) -> np.ndarray:
@@ -428,9 +426,8 @@ class CompiledOSQP:
 
         When OSQP ends without converging (its iteration budget spent, or "solved inaccurate")
         and time is left, the same data are solved by Clarabel, and OSQP is warm-started from
-        that solution. Until OSQP converges again (probed on every STALL_PROBE-th solve with
-        RETRY_MAX_ITER iterations) Clarabel solves directly. OSQP's infeasibility certificates
-        are trusted.
+        that solution; until OSQP converges again it gets RETRY_MAX_ITER iterations per solve.
+        OSQP's infeasibility certificates are trusted.
         """
         t_start = time.perf_counter()
         P, q, A, lower, upper = self.problem_data()
@@ -439,14 +436,7 @@ class CompiledOSQP:
             self._write(None)
             return "solver_error"  # never hand non-finite data to OSQP
         limit = max(float(time_limit), 1e-6) if time_limit else 0.0
-        # Stalls come in runs (a master robot sweeping across the arm for a few tenths of a
-        # second): while they last, Clarabel solves directly and OSQP is only probed every
-        # STALL_PROBE-th solve, with RETRY_MAX_ITER iterations from Clarabel's last solution.
-        probe = not self._stalled or self._stalled_solves % STALL_PROBE == 0
-        status, x = "user_limit", None
-        self.last_iterations = 0
-        if probe:
-            status, x = self._osqp(P, q, A, lower, upper, limit)
+        status, x = self._osqp(P, q, A, lower, upper, limit)
         left = None if not limit else limit - (time.perf_counter() - t_start)
         if status in ("optimal_inaccurate", "user_limit", "solver_error") and (
             left is None or left > 0
@@ -457,11 +447,8 @@ class CompiledOSQP:
                 self.last_solver = "clarabel"
                 self.backup_solves += 1
                 self._stalled = True
-                self._stalled_solves += 1
-                if status in _USABLE and self.solver is not None:
+                if status in _USABLE:
                     self.solver.warm_start(x=x, y=y)
-            elif not probe:  # no backup answer: OSQP after all
-                status, x = self._osqp(P, q, A, lower, upper, limit)
         # An unconverged iterate is still returned: the caller verifies every candidate plan
         # on the true SI and the bounds, so a usable iterate is not thrown away.
         self._write(x if status in _USABLE else None)
@@ -486,6 +473,9 @@ class CompiledOSQP:
         if limit != self._time_limit:
             self.solver.update_settings(time_limit=limit)
             self._time_limit = limit
+        # Stalls come in runs (a master robot sweeping across the arm for a few tenths of a
+        # second): right after a solve that needed Clarabel OSQP only gets RETRY_MAX_ITER,
+        # enough to converge from Clarabel's solution, before Clarabel takes over again.
         budget = RETRY_MAX_ITER if self._stalled else int(self.settings["max_iter"])
         if budget != self._max_iter:
             self.solver.update_settings(max_iter=budget)
@@ -498,7 +488,7 @@ class CompiledOSQP:
         self.last_iterations = int(res.info.iter)
         self.last_solver = "osqp"
         if res.info.status in ("solved", "primal infeasible"):
-            self._stalled, self._stalled_solves = False, 0
+            self._stalled = False
         x = res.x if np.all(np.isfinite(res.x)) else None
         return _STATUS.get(res.info.status, "solver_error"), x
 
@@ -525,6 +515,9 @@ class CompiledOSQP:
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         settings.tol_feas = settings.tol_gap_abs = settings.tol_gap_rel = CLARABEL_TOL
+        # rows normalised, variables of one scale (QPProblem): Clarabel's own equilibration
+        # only costs time here (itri_rrc: fewer replans over 10 ms, 20 instead of 28 of 583)
+        settings.equilibrate_enable = False
         settings.time_limit = max(time_limit, 1e-4) if time_limit is not None else math.inf
         try:
             if self._ipm is None:

@@ -166,9 +166,8 @@ def test_a_ctrl_c_that_osqp_trapped_reaches_python(monkeypatch: pytest.MonkeyPat
 
 def test_an_unconverged_osqp_solve_is_finished_by_clarabel(monkeypatch: pytest.MonkeyPatch) -> None:
     """Out of ADMM iterations, the fast path hands the same data to Clarabel: its answer is the
-    problem's optimum (CVXPY's own Clarabel solve as reference). During the stall Clarabel
-    solves directly; OSQP is probed on every STALL_PROBE-th solve, warm-started from Clarabel's
-    primal and dual solution, and then needs only its first termination check."""
+    problem's optimum (CVXPY's own Clarabel solve as reference), and OSQP, warm-started from it
+    (primal and dual), needs only its first termination check on the next solve."""
     import planner.qp as qp_module
 
     qp = _filled(np.random.default_rng(4))
@@ -180,14 +179,10 @@ def test_an_unconverged_osqp_solve_is_finished_by_clarabel(monkeypatch: pytest.M
     assert compiled.last_iterations == 3 and compiled.last_solver == "clarabel"
     assert compiled.backup_solves == 1
     np.testing.assert_allclose(qp.u.value, reference, atol=1e-5)
-    solvers = []
-    for _ in range(qp_module.STALL_PROBE):
-        assert qp.solve() == "optimal"
-        solvers.append(compiled.last_solver)
-    assert solvers == ["clarabel"] * (qp_module.STALL_PROBE - 1) + ["osqp"]
+    assert qp.solve() == "optimal"  # with RETRY_MAX_ITER iterations after the stall
+    assert compiled.last_solver == "osqp"
     assert compiled.last_iterations <= 25  # OSQP's first check_termination interval
     np.testing.assert_allclose(qp.u.value, reference, atol=1e-3)
-    assert qp.solve() == "optimal" and compiled.last_solver == "osqp"  # the stall is over
 
 
 def test_osqp_infeasibility_is_not_second_guessed() -> None:
