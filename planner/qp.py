@@ -515,9 +515,6 @@ class CompiledOSQP:
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         settings.tol_feas = settings.tol_gap_abs = settings.tol_gap_rel = CLARABEL_TOL
-        # rows normalised, variables of one scale (QPProblem): Clarabel's own equilibration
-        # only costs time here (itri_rrc: fewer replans over 10 ms, 20 instead of 28 of 583)
-        settings.equilibrate_enable = False
         settings.time_limit = max(time_limit, 1e-4) if time_limit is not None else math.inf
         try:
             if self._ipm is None:
