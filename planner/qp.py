@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import signal
 import time
+import warnings
 from dataclasses import dataclass
 
 import clarabel
@@ -278,7 +279,8 @@ class QPProblem:
 
         ``fast`` (default) re-applies the parameters through the map CVXPY compiled once and
         updates OSQP in place (:class:`CompiledOSQP`); ``fast=False`` goes through
-        ``Problem.solve`` (same problem data, CVXPY's own reduction chain each time).
+        ``Problem.solve`` (same problem data, CVXPY's own reduction chain each time), with the
+        same Clarabel backup when OSQP does not converge within its budget.
         ``time_limit`` (s, fast path only) stops OSQP's iterations after that long (status
         ``user_limit``, the last iterate kept for the caller to verify).
         """
@@ -286,11 +288,25 @@ class QPProblem:
             self.compile()
             assert self._compiled is not None
             return self._compiled.solve(time_limit)
-        try:
-            self.problem.solve(solver=cp.OSQP, warm_start=True, **OSQP_SETTINGS)
+        try:  # the same two steps through CVXPY's own reduction chain: OSQP, then Clarabel
+            with warnings.catch_warnings():  # an inaccurate OSQP answer is handled right below
+                warnings.filterwarnings("ignore", "Solution may be inaccurate", UserWarning)
+                self.problem.solve(solver=cp.OSQP, warm_start=True, **OSQP_SETTINGS)
+            status = str(self.problem.status)
         except cp.error.SolverError:
-            return "solver_error"
-        return str(self.problem.status)
+            status = "solver_error"
+        if status in ("optimal_inaccurate", "user_limit", "solver_error"):
+            tol = {
+                "tol_feas": CLARABEL_TOL,
+                "tol_gap_abs": CLARABEL_TOL,
+                "tol_gap_rel": CLARABEL_TOL,
+            }
+            try:
+                self.problem.solve(solver=cp.CLARABEL, **tol)
+                status = str(self.problem.status)
+            except cp.error.SolverError:
+                return "solver_error"
+        return status
 
     def set_lookahead_rows(self, G: np.ndarray, h: np.ndarray) -> None:
         """Write the look-ahead block G_T (lookahead_rows, n), h_T (lookahead_rows,)."""
