@@ -1,4 +1,5 @@
-"""End-to-end: every scenario, headless, QPS, through the CLI's own pipeline.
+"""End-to-end: every scenario × {QP, QPS} × {candidate 1, 2}, headless, through the CLI's own
+pipeline.
 
 Safety is judged on ground truth, independently of the planner: the SI of every logged state is
 recomputed from ``q``/``qd`` and the logged ground-truth agents by dense sampling of each agent's
@@ -84,21 +85,19 @@ def _assert_safe_run_to_goal(out: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("candidate", [1, 2])
+@pytest.mark.parametrize("formulation", ["qps", "qp"])
 @pytest.mark.parametrize("name", SCENARIOS)
-def test_scenario_reaches_goal_safely_with_qps(name: str, tmp_path: Path) -> None:
-    out = tmp_path / name
-    assert main(["run", name, "--formulation", "qps", "--out", str(out)]) == 0
-    _assert_safe_run_to_goal(out)
-
-
-@pytest.mark.slow
-def test_the_slave_escapes_the_master_with_qp_candidate_2(tmp_path: Path) -> None:
-    """two_link_rrc, QP, candidate 2: the master sweeps across the slave's path faster than the
+def test_scenario_reaches_goal_safely(
+    name: str, formulation: str, candidate: int, tmp_path: Path
+) -> None:
+    """Every scenario × {QPS, QP} × {candidate 1, 2} (the planner issue's matrix). Among them
+    two_link_rrc QP candidate 2: the master sweeps across the slave's path faster than the
     slave's joints can retreat once a 0.16 s plan has led it into the sweep (without the
     scenario's look-ahead rows the QP turned infeasible for ~50 replans, SI up to 2.4)."""
-    out = tmp_path / "rrc_qp_c2"
-    args = ["run", "two_link_rrc", "--formulation", "qp", "--candidate", "2", "--out", str(out)]
-    assert main(args) == 0
+    out = tmp_path / f"{name}_{formulation}_c{candidate}"
+    args = ["run", name, "--formulation", formulation, "--candidate", str(candidate)]
+    assert main([*args, "--out", str(out)]) == 0
     _assert_safe_run_to_goal(out)
 
 
