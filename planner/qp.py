@@ -136,7 +136,6 @@ class QPProblem:
             raise ValueError(f"q_only = {q_only} must lie in [0, capacity = {capacity}]")
         self.n, self.m, self.N, self.dt, self.capacity = n, m, N, dt, capacity
         self.q_only = q_only
-        self.lookahead_rows = lookahead_rows
         self.weights = weights
         A, B = discrete_model(n, dt)
         Bw = B / dt  # z_(k+1) = A_d z_(k) + (B_d / Δt) w_(k)
@@ -295,7 +294,7 @@ class QPProblem:
             status = str(self.problem.status)
         except cp.error.SolverError:
             status = "solver_error"
-        if status in ("optimal_inaccurate", "user_limit", "solver_error"):
+        if status in _NEEDS_BACKUP:
             tol = {
                 "tol_feas": CLARABEL_TOL,
                 "tol_gap_abs": CLARABEL_TOL,
@@ -345,6 +344,7 @@ _STATUS = {
 
 
 _USABLE = ("optimal", "optimal_inaccurate", "user_limit")  # statuses whose x is handed on
+_NEEDS_BACKUP = ("optimal_inaccurate", "user_limit", "solver_error")  # OSQP did not converge
 _CLARABEL_STATUS = {
     "Solved": "optimal",
     "AlmostSolved": "optimal_inaccurate",
@@ -454,9 +454,7 @@ class CompiledOSQP:
         limit = max(float(time_limit), 1e-6) if time_limit else 0.0
         status, x = self._osqp(P, q, A, lower, upper, limit)
         left = None if not limit else limit - (time.perf_counter() - t_start)
-        if status in ("optimal_inaccurate", "user_limit", "solver_error") and (
-            left is None or left > 0
-        ):
+        if status in _NEEDS_BACKUP and (left is None or left > 0):
             backup = self._clarabel(P, q, A, upper, left)
             if backup is not None:
                 status, x, y = backup
