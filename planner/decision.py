@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from planner.agents import AgentPrediction
-from planner.qp import PAD_RHS, QPProblem, QPWeights, discrete_model
+from planner.qp import PAD_RHS, QPProblem, QPWeights
 from planner.robot import Robot
 from planner.safety import SafetyParams, evaluate
 
@@ -123,13 +123,12 @@ class ReplanResult:
 def rollout(z0: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     """States z_(1..N) of (4.8) from z_(0) and inputs u_(0..N−1)."""
     n = u.shape[-1]
-    A, B = discrete_model(n, dt)
-    z = np.empty((len(u), 2 * n))
-    cur = z0
-    for k in range(len(u)):  # N ≤ 16 small matrix-vector products
-        cur = A @ cur + B @ u[k]
-        z[k] = cur
-    return z
+    # the double integrator in closed form: q̇_(k+1) = q̇_(k) + Δt u_(k) and
+    # q_(k+1) = q_(k) + Δt q̇_(k) + Δt²/2 u_(k), summed over the horizon at once
+    qd = z0[n:] + dt * np.cumsum(u, axis=0)
+    qd_before = np.concatenate([z0[None, n:], qd[:-1]])
+    q = z0[:n] + np.cumsum(dt * qd_before + 0.5 * dt**2 * u, axis=0)
+    return np.concatenate([q, qd], axis=1)
 
 
 def saturate_inputs(

@@ -64,7 +64,17 @@ OSQP_SETTINGS: dict[str, float | int | bool] = {
 # Clarabel's own tolerances are 1e-8; 1e-7 on feasibility and gap is ample for a plan that is
 # verified on the true SI and rolled out exactly afterwards, and saves a few IPM iterations.
 CLARABEL_TOL = 1e-7
+# Clarabel refines every KKT solve iteratively by default. On the QPs captured from the scenario
+# runs (itri_rrc, two_link_rrc, two_link_hrc) the refinement took a third to two thirds of each
+# Clarabel solve, with the same interior-point iterations and status without it and plans that
+# differ by at most 7e-5 (rad, rad/s): its regularised KKT solves are accurate enough here.
+CLARABEL_REFINEMENT = False
 RETRY_MAX_ITER = 50  # OSQP's budget right after a solve that needed Clarabel
+# During a stall OSQP is probed with RETRY_MAX_ITER iterations only now and then: after each
+# failed probe the number of solves left to Clarabel alone doubles, up to MAX_PROBE_GAP. Measured
+# on itri_rrc QP: 122 of 123 probes right after a Clarabel solve failed (a stall lasts tens of
+# replans), each costing an OSQP update with refactorisation and 50 ADMM iterations (~1 ms).
+MAX_PROBE_GAP = 8
 
 
 def _difference_gram(N: int, n: int) -> sp.csc_matrix:
@@ -408,6 +418,8 @@ class CompiledOSQP:
         self._time_limit = 0.0  # OSQP's time_limit setting now in force (0: none)
         self._max_iter = int(settings["max_iter"])  # OSQP's max_iter now in force
         self._stalled = False  # the last solve needed the Clarabel backup
+        self._probe_gap = 0  # solves left to Clarabel alone after the last failed probe
+        self._probe_wait = 0  # of which still to come
         self._ipm: clarabel.DefaultSolver | None = None  # the backup, set up at its first use
 
     def _vector(self) -> np.ndarray:
@@ -442,7 +454,9 @@ class CompiledOSQP:
 
         When OSQP ends without converging (its iteration budget spent, or "solved inaccurate")
         and time is left, the same data are solved by Clarabel, and OSQP is warm-started from
-        that solution; until OSQP converges again it gets RETRY_MAX_ITER iterations per solve.
+        that solution; until OSQP converges again it gets RETRY_MAX_ITER iterations per solve, and
+        after each such probe that fails, twice as many solves (up to MAX_PROBE_GAP) go to
+        Clarabel alone before the next probe.
         OSQP's infeasibility certificates are trusted.
         """
         t_start = time.perf_counter()
@@ -452,7 +466,16 @@ class CompiledOSQP:
             self._write(None)
             return "solver_error"  # never hand non-finite data to OSQP
         limit = max(float(time_limit), 1e-6) if time_limit else 0.0
-        status, x = self._osqp(P, q, A, lower, upper, limit)
+        if self._stalled and self._probe_wait > 0:  # OSQP is not even tried (see MAX_PROBE_GAP)
+            self._probe_wait -= 1
+            status, x = "user_limit", None
+            self.last_iterations = 0
+        else:
+            probe = self._stalled
+            status, x = self._osqp(P, q, A, lower, upper, limit)
+            if probe and status in _NEEDS_BACKUP:  # still stalled: probe less often
+                self._probe_gap = min(max(2 * self._probe_gap, 1), MAX_PROBE_GAP)
+                self._probe_wait = self._probe_gap
         left = None if not limit else limit - (time.perf_counter() - t_start)
         if status in _NEEDS_BACKUP and (left is None or left > 0):
             backup = self._clarabel(P, q, A, upper, left)
@@ -460,6 +483,8 @@ class CompiledOSQP:
                 status, x, y = backup
                 self.last_solver = "clarabel"
                 self.backup_solves += 1
+                if not self._stalled:  # a new stall: the next solve probes OSQP
+                    self._probe_gap = self._probe_wait = 0
                 self._stalled = True
                 if status in _USABLE:
                     self.solver.warm_start(x=x, y=y)
@@ -509,8 +534,8 @@ class CompiledOSQP:
     def _write(self, x: np.ndarray | None) -> None:
         """Variable values from the solver's x (``None``: clear them)."""
         values = None if x is None else self.prog.split_solution(x)
-        for var in self.variables:
-            var.value = None if values is None else values[var.id]
+        for var in self.variables:  # save_value: the solver's own shapes, no re-validation
+            var.save_value(None if values is None else values[var.id])
 
     def _clarabel(
         self,
@@ -529,6 +554,7 @@ class CompiledOSQP:
         settings = clarabel.DefaultSettings()
         settings.verbose = False
         settings.tol_feas = settings.tol_gap_abs = settings.tol_gap_rel = CLARABEL_TOL
+        settings.iterative_refinement_enable = CLARABEL_REFINEMENT
         settings.time_limit = max(time_limit, 1e-4) if time_limit is not None else math.inf
         try:
             if self._ipm is None:

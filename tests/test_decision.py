@@ -11,6 +11,7 @@ import pytest
 
 from planner.agents import AgentPrediction
 from planner.decision import BOUND_INSET, DecisionMaker, rollout, saturate_inputs
+from planner.qp import discrete_model
 from planner.safety import SafetyParams, evaluate
 from planner.scenario import load_scenario
 from planner.simulation import RunOptions, Simulation, planner_config
@@ -332,3 +333,16 @@ def test_qps_adds_rows_it_left_out_without_relinearising(monkeypatch: pytest.Mon
             shifted = 0.5 * np.concatenate([margin_before[1:], margin_before[-1:]])
             np.testing.assert_allclose(dm._margin, shifted)  # no back-off for left-out rows
     assert seen >= 1
+
+
+def test_rollout_is_the_discretised_double_integrator() -> None:
+    """The closed-form rollout equals N steps of z_(k+1) = A_d z_(k) + B_d u_(k) (4.8)."""
+    rng = np.random.default_rng(11)
+    n, N, dt = 6, 16, 0.01
+    z0, u = rng.normal(size=2 * n), rng.normal(scale=5.0, size=(N, n))
+    A, B = discrete_model(n, dt)
+    expected, cur = [], z0
+    for k in range(N):
+        cur = A @ cur + B @ u[k]
+        expected.append(cur)
+    np.testing.assert_allclose(rollout(z0, u, dt), np.array(expected), rtol=0, atol=1e-12)

@@ -185,6 +185,49 @@ def test_an_unconverged_osqp_solve_is_finished_by_clarabel(monkeypatch: pytest.M
     np.testing.assert_allclose(qp.u.value, reference, atol=1e-3)
 
 
+def test_osqp_is_probed_ever_less_often_during_a_stall(monkeypatch: pytest.MonkeyPatch) -> None:
+    """While OSQP keeps failing, the solves between its probes double up to MAX_PROBE_GAP (each
+    answered by Clarabel); the first probe that converges ends the stall."""
+    import planner.qp as qp_module
+
+    qp = _filled(np.random.default_rng(4))
+    qp.compile()
+    compiled = qp._compiled
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "max_iter", 3)
+    monkeypatch.setattr(qp_module, "RETRY_MAX_ITER", 3)
+    called: list[bool] = []
+    osqp_solve = compiled._osqp
+
+    def spy(*args: object) -> tuple[str, np.ndarray | None]:
+        called[-1] = True
+        return osqp_solve(*args)
+
+    monkeypatch.setattr(compiled, "_osqp", spy)
+    rng = np.random.default_rng(5)
+    for _ in range(30):  # a new problem every time, as in a stall (the master sweeping across)
+        _randomize(qp, rng)
+        called.append(False)
+        assert qp.solve() == "optimal" and compiled.last_solver == "clarabel"
+    gaps, gap = [], 0
+    for tried in called[1:]:  # after the first, failed, solve
+        if tried:
+            gaps.append(gap)
+            gap = 0
+        else:
+            gap += 1
+    assert gaps[:6] == [0, 1, 2, 4, 8, 8]
+    assert compiled.backup_solves == 30
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "max_iter", 300)
+    monkeypatch.setattr(qp_module, "RETRY_MAX_ITER", 300)
+    while True:  # Clarabel alone until the next probe, which converges with its full budget
+        _randomize(qp, rng)
+        called.append(False)
+        assert qp.solve() == "optimal"
+        if called[-1]:
+            break
+    assert compiled.last_solver == "osqp" and not compiled._stalled
+
+
 def test_osqp_infeasibility_is_not_second_guessed() -> None:
     """A certificate of infeasibility from OSQP ends the solve: no Clarabel, no values."""
     qp = _filled(np.random.default_rng(5))
