@@ -46,9 +46,10 @@ LOOKAHEAD_PENALTY = 1e3
 # into its brake fallback although the QP was feasible. Past the budget the same problem data go
 # to Clarabel (an interior-point solver, shipped with CVXPY), whose 10-20 iterations do not
 # depend on the conditioning of the active set: see :meth:`CompiledOSQP.solve`. One Clarabel
-# solve costs about 300 ADMM iterations on every problem shape here (measured on captured QPs:
-# 295 two_link_rrc, 342 two_link_hrc, 329 itri_rrc, 320 itri_hrc QPS, 443 itri_hrc QP), so with
-# a budget of 300 a stalled solve costs at most about two interior-point solves. Over the 16 runs
+# solve (without iterative refinement, CLARABEL_REFINEMENT) costs about 130-210 ADMM iterations
+# (medians on captured QPs: 126 two_link_rrc, 136 two_link_hrc, 209 itri_rrc), so a solve that
+# runs out of the budget of 300 costs about two to three interior-point solves; it happens about
+# once per contact phase, which Clarabel then solves to its end (ACTIVE_DUAL). Over the 16 runs
 # of the scenario matrix budgets of 200, 300 and 1000 gave the same goals and max SI.
 OSQP_SETTINGS: dict[str, float | int | bool] = {
     "eps_abs": 1e-4,
@@ -69,12 +70,14 @@ CLARABEL_TOL = 1e-7
 # Clarabel solve, with the same interior-point iterations and status without it and plans that
 # differ by at most 7e-5 (rad, rad/s): its regularised KKT solves are accurate enough here.
 CLARABEL_REFINEMENT = False
-RETRY_MAX_ITER = 50  # OSQP's budget right after a solve that needed Clarabel
-# During a stall OSQP is probed with RETRY_MAX_ITER iterations only now and then: after each
-# failed probe the number of solves left to Clarabel alone doubles, up to MAX_PROBE_GAP. Measured
-# on itri_rrc QP: 122 of 123 probes right after a Clarabel solve failed (a stall lasts tens of
-# replans), each costing an OSQP update with refactorisation and 50 ADMM iterations (~1 ms).
-MAX_PROBE_GAP = 8
+# A stall lasts as long as the plan rides coupled rows (rows on more than one variable: the
+# safety and look-ahead rows, not the bounds): while Clarabel's last solution has any of them
+# active, the next solve goes straight to Clarabel; once none is active OSQP takes over again,
+# warm-started from that solution. Measured on itri_rrc QP (588 solves, OSQP given its full
+# budget every time): all 35 solves OSQP did not finish had 7 to 12 active coupled rows, while
+# 400 of the 553 it finished had none; probing OSQP with 50 iterations during a stall instead
+# failed 122 times in 123, each costing an update with refactorisation and the iterations.
+ACTIVE_DUAL = 1e-6  # a row is active when its dual exceeds this (relative to the largest, ≥ 1)
 
 
 def _difference_gram(N: int, n: int) -> sp.csc_matrix:
@@ -365,6 +368,14 @@ _CLARABEL_STATUS = {
 }
 
 
+def _rides(y: np.ndarray, rows: np.ndarray) -> bool:
+    """Whether any of ``rows`` is active in the dual y (above ACTIVE_DUAL, relative)."""
+    if not len(rows):
+        return False
+    duals = np.abs(y[rows])
+    return bool(np.any(duals > ACTIVE_DUAL * max(1.0, float(np.abs(y).max()))))
+
+
 class CompiledOSQP:
     """OSQP fed directly from CVXPY's compiled parameter-to-data map.
 
@@ -416,10 +427,9 @@ class CompiledOSQP:
         self.last_solver = "osqp"  # or "clarabel": which solver produced the last answer
         self.backup_solves = 0  # Clarabel solves so far
         self._time_limit = 0.0  # OSQP's time_limit setting now in force (0: none)
-        self._max_iter = int(settings["max_iter"])  # OSQP's max_iter now in force
-        self._stalled = False  # the last solve needed the Clarabel backup
-        self._probe_gap = 0  # solves left to Clarabel alone after the last failed probe
-        self._probe_wait = 0  # of which still to come
+        self._stalled = False  # Clarabel's last solution rides coupled rows: Clarabel again
+        nnz_per_row = np.bincount(a_rows, minlength=n_rows)
+        self._coupled = np.flatnonzero(nnz_per_row[n_eq:] > 1) + n_eq  # inequality rows
         self._ipm: clarabel.DefaultSolver | None = None  # the backup, set up at its first use
 
     def _vector(self) -> np.ndarray:
@@ -454,10 +464,9 @@ class CompiledOSQP:
 
         When OSQP ends without converging (its iteration budget spent, or "solved inaccurate")
         and time is left, the same data are solved by Clarabel, and OSQP is warm-started from
-        that solution; until OSQP converges again it gets RETRY_MAX_ITER iterations per solve, and
-        after each such probe that fails, twice as many solves (up to MAX_PROBE_GAP) go to
-        Clarabel alone before the next probe.
-        OSQP's infeasibility certificates are trusted.
+        that solution. While Clarabel's last solution has active coupled rows (see
+        ACTIVE_DUAL) the next solve goes to Clarabel directly. OSQP's infeasibility
+        certificates are trusted.
         """
         t_start = time.perf_counter()
         P, q, A, lower, upper = self.problem_data()
@@ -466,16 +475,11 @@ class CompiledOSQP:
             self._write(None)
             return "solver_error"  # never hand non-finite data to OSQP
         limit = max(float(time_limit), 1e-6) if time_limit else 0.0
-        if self._stalled and self._probe_wait > 0:  # OSQP is not even tried (see MAX_PROBE_GAP)
-            self._probe_wait -= 1
+        if self._stalled:  # still riding the rows OSQP could not finish on: Clarabel
             status, x = "user_limit", None
             self.last_iterations = 0
         else:
-            probe = self._stalled
             status, x = self._osqp(P, q, A, lower, upper, limit)
-            if probe and status in _NEEDS_BACKUP:  # still stalled: probe less often
-                self._probe_gap = min(max(2 * self._probe_gap, 1), MAX_PROBE_GAP)
-                self._probe_wait = self._probe_gap
         left = None if not limit else limit - (time.perf_counter() - t_start)
         if status in _NEEDS_BACKUP and (left is None or left > 0):
             backup = self._clarabel(P, q, A, upper, left)
@@ -483,10 +487,8 @@ class CompiledOSQP:
                 status, x, y = backup
                 self.last_solver = "clarabel"
                 self.backup_solves += 1
-                if not self._stalled:  # a new stall: the next solve probes OSQP
-                    self._probe_gap = self._probe_wait = 0
-                self._stalled = True
-                if status in _USABLE:
+                self._stalled = status in _USABLE and _rides(y, self._coupled)
+                if status in _USABLE and self.solver is not None:
                     self.solver.warm_start(x=x, y=y)
         # An unconverged iterate is still returned: the caller verifies every candidate plan
         # on the true SI and the bounds, so a usable iterate is not thrown away.
@@ -512,13 +514,6 @@ class CompiledOSQP:
         if limit != self._time_limit:
             self.solver.update_settings(time_limit=limit)
             self._time_limit = limit
-        # Stalls come in runs (a master robot sweeping across the arm for a few tenths of a
-        # second): right after a solve that needed Clarabel OSQP only gets RETRY_MAX_ITER,
-        # enough to converge from Clarabel's solution, before Clarabel takes over again.
-        budget = RETRY_MAX_ITER if self._stalled else int(self.settings["max_iter"])
-        if budget != self._max_iter:
-            self.solver.update_settings(max_iter=budget)
-            self._max_iter = budget
         res = self.solver.solve(raise_error=False)
         if res.info.status_val == osqp.SolverStatus.OSQP_SIGINT:
             # OSQP traps SIGINT while it iterates and only stops itself: hand the user's Ctrl+C
@@ -526,8 +521,6 @@ class CompiledOSQP:
             signal.raise_signal(signal.SIGINT)
         self.last_iterations = int(res.info.iter)
         self.last_solver = "osqp"
-        if res.info.status in ("solved", "primal infeasible"):
-            self._stalled = False
         x = res.x if np.all(np.isfinite(res.x)) else None
         return _STATUS.get(res.info.status, "solver_error"), x
 

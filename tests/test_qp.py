@@ -171,30 +171,34 @@ def test_an_unconverged_osqp_solve_is_finished_by_clarabel(monkeypatch: pytest.M
     import planner.qp as qp_module
 
     qp = _filled(np.random.default_rng(4))
+    G = qp.safety_matrix()
+    qp.set_safety_rows(G, np.full((N, CAP), 50.0))  # no active safety row: no stall follows
     qp.problem.solve(solver=cp.CLARABEL)
     reference = qp.u.value.copy()
     monkeypatch.setitem(qp_module.OSQP_SETTINGS, "max_iter", 3)
     assert qp.solve() == "optimal"
     compiled = qp._compiled
     assert compiled.last_iterations == 3 and compiled.last_solver == "clarabel"
-    assert compiled.backup_solves == 1
+    assert compiled.backup_solves == 1 and not compiled._stalled
     np.testing.assert_allclose(qp.u.value, reference, atol=1e-5)
-    assert qp.solve() == "optimal"  # with RETRY_MAX_ITER iterations after the stall
+    compiled.solver.update_settings(max_iter=300)
+    assert qp.solve() == "optimal"
     assert compiled.last_solver == "osqp"
     assert compiled.last_iterations <= 25  # OSQP's first check_termination interval
     np.testing.assert_allclose(qp.u.value, reference, atol=1e-3)
 
 
-def test_osqp_is_probed_ever_less_often_during_a_stall(monkeypatch: pytest.MonkeyPatch) -> None:
-    """While OSQP keeps failing, the solves between its probes double up to MAX_PROBE_GAP (each
-    answered by Clarabel); the first probe that converges ends the stall."""
-    import planner.qp as qp_module
+def test_a_stall_lasts_while_clarabel_rides_coupled_rows(monkeypatch: pytest.MonkeyPatch) -> None:
+    """After OSQP failed, Clarabel keeps solving while its solution has an active coupled row
+    (here x₁ + x₂ ≤ b; the bounds do not count); the solve after one without goes to OSQP."""
+    from planner.qp import OSQP_SETTINGS, CompiledOSQP
 
-    qp = _filled(np.random.default_rng(4))
-    qp.compile()
-    compiled = qp._compiled
-    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "max_iter", 3)
-    monkeypatch.setattr(qp_module, "RETRY_MAX_ITER", 3)
+    x = cp.Variable(2)
+    c, b = cp.Parameter(2), cp.Parameter()
+    problem = cp.Problem(
+        cp.Minimize(cp.sum_squares(x - c)), [cp.sum(x) <= b, x >= -10, x <= 10]
+    )
+    compiled = CompiledOSQP(problem, {**OSQP_SETTINGS, "max_iter": 1})  # OSQP never finishes
     called: list[bool] = []
     osqp_solve = compiled._osqp
 
@@ -203,29 +207,21 @@ def test_osqp_is_probed_ever_less_often_during_a_stall(monkeypatch: pytest.Monke
         return osqp_solve(*args)
 
     monkeypatch.setattr(compiled, "_osqp", spy)
-    rng = np.random.default_rng(5)
-    for _ in range(30):  # a new problem every time, as in a stall (the master sweeping across)
-        _randomize(qp, rng)
+    # (c, b) -> projection of c onto x₁ + x₂ ≤ b, and whether OSQP is tried
+    cases = [
+        ((1.0, 1.0), 0.0, (0.0, 0.0), True),  # OSQP fails; Clarabel's answer rides the row
+        ((2.0, 1.0), 0.0, (0.5, -0.5), False),  # still riding it: Clarabel directly
+        ((2.0, 1.0), 5.0, (2.0, 1.0), False),  # Clarabel directly; the row is now inactive
+        ((1.5, 1.0), 5.0, (1.5, 1.0), True),  # OSQP is tried again
+    ]
+    for c_val, b_val, expected, osqp_tried in cases:
+        c.value, b.value = np.array(c_val), b_val
         called.append(False)
-        assert qp.solve() == "optimal" and compiled.last_solver == "clarabel"
-    gaps, gap = [], 0
-    for tried in called[1:]:  # after the first, failed, solve
-        if tried:
-            gaps.append(gap)
-            gap = 0
-        else:
-            gap += 1
-    assert gaps[:6] == [0, 1, 2, 4, 8, 8]
-    assert compiled.backup_solves == 30
-    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "max_iter", 300)
-    monkeypatch.setattr(qp_module, "RETRY_MAX_ITER", 300)
-    while True:  # Clarabel alone until the next probe, which converges with its full budget
-        _randomize(qp, rng)
-        called.append(False)
-        assert qp.solve() == "optimal"
-        if called[-1]:
-            break
-    assert compiled.last_solver == "osqp" and not compiled._stalled
+        assert compiled.solve() == "optimal"
+        assert called[-1] == osqp_tried
+        assert compiled.last_solver == "clarabel"  # one ADMM iteration never suffices
+        np.testing.assert_allclose(x.value, expected, atol=1e-6)
+    assert compiled.backup_solves == 4
 
 
 def test_osqp_infeasibility_is_not_second_guessed() -> None:
