@@ -195,9 +195,7 @@ def test_a_stall_lasts_while_clarabel_rides_coupled_rows(monkeypatch: pytest.Mon
 
     x = cp.Variable(2)
     c, b = cp.Parameter(2), cp.Parameter()
-    problem = cp.Problem(
-        cp.Minimize(cp.sum_squares(x - c)), [cp.sum(x) <= b, x >= -10, x <= 10]
-    )
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [cp.sum(x) <= b, x >= -10, x <= 10])
     compiled = CompiledOSQP(problem, {**OSQP_SETTINGS, "max_iter": 1})  # OSQP never finishes
     called: list[bool] = []
     osqp_solve = compiled._osqp
