@@ -70,6 +70,11 @@ CLARABEL_TOL = 1e-7
 # Clarabel solve, with the same interior-point iterations and status without it and plans that
 # differ by at most 7e-5 (rad, rad/s): its regularised KKT solves are accurate enough here.
 CLARABEL_REFINEMENT = False
+# Clarabel's Ruiz equilibration off: the rows are normalised already (planner.decision) and OSQP
+# scales its own copy. Without refinement, on the same captured QPs (3 repetitions, interleaved)
+# the interior-point iterations drop from 12 to 10 (median) and the solve time by 10-12 %
+# (itri_rrc 4.15 -> 3.66 ms, two_link_hrc 1.64 -> 1.45 ms), every solve still "Solved".
+CLARABEL_EQUILIBRATION = False
 # A stall lasts as long as the plan rides coupled rows (rows on more than one variable: the
 # safety and look-ahead rows, not the bounds): while Clarabel's last solution has any of them
 # active, the next solve goes straight to Clarabel; once none is active OSQP takes over again,
@@ -368,6 +373,17 @@ _CLARABEL_STATUS = {
 }
 
 
+def _clarabel_settings(time_limit: float) -> clarabel.DefaultSettings:
+    """Clarabel's settings for the backup solve (time_limit in s, inf: none)."""
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_feas = settings.tol_gap_abs = settings.tol_gap_rel = CLARABEL_TOL
+    settings.iterative_refinement_enable = CLARABEL_REFINEMENT
+    settings.equilibrate_enable = CLARABEL_EQUILIBRATION
+    settings.time_limit = time_limit
+    return settings
+
+
 def _rides(y: np.ndarray, rows: np.ndarray) -> bool:
     """Whether any of ``rows`` is active in the dual y (above ACTIVE_DUAL, relative)."""
     if not len(rows):
@@ -431,6 +447,7 @@ class CompiledOSQP:
         nnz_per_row = np.bincount(a_rows, minlength=n_rows)
         self._coupled = np.flatnonzero(nnz_per_row[n_eq:] > 1) + n_eq  # inequality rows
         self._ipm: clarabel.DefaultSolver | None = None  # the backup, set up at its first use
+        self._ipm_limit = math.inf  # Clarabel's time_limit now in force
 
     def _vector(self) -> np.ndarray:
         prog = self.prog
@@ -544,20 +561,20 @@ class CompiledOSQP:
         Returns (status, x, y) with y OSQP's dual (Clarabel's z: both satisfy
         P x + q + Aᵀy = 0), or ``None`` if Clarabel itself failed.
         """
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-        settings.tol_feas = settings.tol_gap_abs = settings.tol_gap_rel = CLARABEL_TOL
-        settings.iterative_refinement_enable = CLARABEL_REFINEMENT
-        settings.time_limit = max(time_limit, 1e-4) if time_limit is not None else math.inf
+        limit = max(time_limit, 1e-4) if time_limit is not None else math.inf
         try:
             if self._ipm is None:
                 cones = [
                     clarabel.ZeroConeT(self._n_eq),
                     clarabel.NonnegativeConeT(self._n_rows - self._n_eq),
                 ]
-                self._ipm = clarabel.DefaultSolver(P, q, A, upper, cones, settings)
-            else:  # same sparsity pattern every time: only the values (no new symbolic setup)
-                self._ipm.update(q=q, A=A, b=upper, settings=settings)
+                self._ipm = clarabel.DefaultSolver(P, q, A, upper, cones, _clarabel_settings(limit))
+                self._ipm_limit = limit
+            elif limit != self._ipm_limit:  # same sparsity pattern: only values (and settings)
+                self._ipm.update(q=q, A=A, b=upper, settings=_clarabel_settings(limit))
+                self._ipm_limit = limit
+            else:
+                self._ipm.update(q=q, A=A, b=upper)
             sol = self._ipm.solve()
         except Exception:  # a failed backup leaves OSQP's answer in place
             self._ipm = None
