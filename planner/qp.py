@@ -83,6 +83,20 @@ CLARABEL_EQUILIBRATION = False
 # 400 of the 553 it finished had none; probing OSQP with 50 iterations during a stall instead
 # failed 122 times in 123, each costing an update with refactorisation and the iterations.
 ACTIVE_DUAL = 1e-6  # a row is active when its dual exceeds this (relative to the largest, ≥ 1)
+# Clarabel's work grows with every coupled row (on itri_rrc QP the 216 safety rows are three
+# quarters of each interior-point iteration) while a plan rides only a few of them. The backup
+# therefore solves with the coupled rows whose slack at a reference point (OSQP's last iterate
+# of this solve, else the last solution) is at most BACKUP_SLACK (rows are normalised by their
+# gradient, so this is ≈ rad), checks every row it left out on the solution and, if any is
+# violated by more than BACKUP_ROW_TOL, adds those and solves again; after BACKUP_ROUNDS
+# selections it solves with all rows. A relaxation whose optimum satisfies all rows is optimal
+# for the full problem, and an infeasible relaxation proves the full problem infeasible.
+# Measured on 199 consecutive Clarabel QPs of itri_rrc QP (slack at the previous solution):
+# 17 of 216 rows kept (median), one round each, 1.8 ms per backup with its setup against 4.6 ms
+# for all rows, solutions within 1.1e-4 of the full problem's.
+BACKUP_SLACK = 0.1
+BACKUP_ROW_TOL = 1e-6
+BACKUP_ROUNDS = 3
 
 
 def _difference_gram(N: int, n: int) -> sp.csc_matrix:
@@ -446,8 +460,8 @@ class CompiledOSQP:
         self._stalled = False  # Clarabel's last solution rides coupled rows: Clarabel again
         nnz_per_row = np.bincount(a_rows, minlength=n_rows)
         self._coupled = np.flatnonzero(nnz_per_row[n_eq:] > 1) + n_eq  # inequality rows
-        self._ipm: clarabel.DefaultSolver | None = None  # the backup, set up at its first use
-        self._ipm_limit = math.inf  # Clarabel's time_limit now in force
+        self._x_last: np.ndarray | None = None  # the last usable solution (any solver)
+        self.backup_rounds = 0  # Clarabel solves of the backups so far (≥ backup_solves)
 
     def _vector(self) -> np.ndarray:
         prog = self.prog
@@ -499,7 +513,7 @@ class CompiledOSQP:
             status, x = self._osqp(P, q, A, lower, upper, limit)
         left = None if not limit else limit - (time.perf_counter() - t_start)
         if status in _NEEDS_BACKUP and (left is None or left > 0):
-            backup = self._clarabel(P, q, A, upper, left)
+            backup = self._clarabel(P, q, A, upper, left, x if x is not None else self._x_last)
             if backup is not None:
                 status, x, y = backup
                 self.last_solver = "clarabel"
@@ -509,6 +523,8 @@ class CompiledOSQP:
                     self.solver.warm_start(x=x, y=y)
         # An unconverged iterate is still returned: the caller verifies every candidate plan
         # on the true SI and the bounds, so a usable iterate is not thrown away.
+        if status in _USABLE and x is not None:
+            self._x_last = x
         self._write(x if status in _USABLE else None)
         return status
 
@@ -554,33 +570,64 @@ class CompiledOSQP:
         A: sp.csc_matrix,
         upper: np.ndarray,
         time_limit: float | None,
+        reference: np.ndarray | None = None,
     ) -> tuple[str, np.ndarray, np.ndarray] | None:
         """The same QP by Clarabel: A x + s = u with s in {0}^n_eq × R₊^rest (OSQP's rows
-        l = u for the equalities, l = −∞ otherwise, as :meth:`problem_data` builds them).
+        l = u for the equalities, l = −∞ otherwise, as :meth:`problem_data` builds them),
+        with the coupled rows selected by their slack at ``reference`` (see BACKUP_SLACK;
+        ``None``: all rows).
 
-        Returns (status, x, y) with y OSQP's dual (Clarabel's z: both satisfy
-        P x + q + Aᵀy = 0), or ``None`` if Clarabel itself failed.
+        Returns (status, x, y) with y OSQP's dual (Clarabel's z, 0 on rows left out: both
+        satisfy P x + q + Aᵀy = 0), or ``None`` if Clarabel itself failed.
         """
-        limit = max(time_limit, 1e-4) if time_limit is not None else math.inf
-        try:
-            if self._ipm is None:
-                cones = [
-                    clarabel.ZeroConeT(self._n_eq),
-                    clarabel.NonnegativeConeT(self._n_rows - self._n_eq),
-                ]
-                self._ipm = clarabel.DefaultSolver(P, q, A, upper, cones, _clarabel_settings(limit))
-                self._ipm_limit = limit
-            elif limit != self._ipm_limit:  # same sparsity pattern: only values (and settings)
-                self._ipm.update(q=q, A=A, b=upper, settings=_clarabel_settings(limit))
-                self._ipm_limit = limit
-            else:
-                self._ipm.update(q=q, A=A, b=upper)
-            sol = self._ipm.solve()
+        t_end = None if time_limit is None else time.perf_counter() + time_limit
+        A_rows = A.tocsr()
+        keep = np.ones(self._n_rows, dtype=bool)
+        if reference is not None and len(self._coupled):
+            slack = upper[self._coupled] - A_rows[self._coupled] @ reference
+            keep[self._coupled] = slack <= BACKUP_SLACK
+        for round_ in range(1, BACKUP_ROUNDS + 2):
+            if round_ > BACKUP_ROUNDS:
+                keep[:] = True  # the selections did not settle: every row
+            rows = np.flatnonzero(keep)
+            left = None if t_end is None else max(t_end - time.perf_counter(), 1e-4)
+            result = self._clarabel_rows(P, q, A_rows[rows].tocsc(), upper[rows], left)
+            self.backup_rounds += 1
+            if result is None:
+                return None
+            status, x, z = result
+            if keep.all() or status not in _USABLE:
+                break  # the full problem, or infeasible / out of time with fewer rows
+            out = self._coupled[~keep[self._coupled]]
+            violated = out[A_rows[out] @ x - upper[out] > BACKUP_ROW_TOL]
+            if not len(violated):
+                break
+            keep[violated] = True
+        y = np.zeros(self._n_rows)
+        y[rows] = z
+        return status, x, y
+
+    def _clarabel_rows(
+        self,
+        P: sp.csc_matrix,
+        q: np.ndarray,
+        A: sp.csc_matrix,
+        b: np.ndarray,
+        time_limit: float | None,
+    ) -> tuple[str, np.ndarray, np.ndarray] | None:
+        """One Clarabel solve of P, q with rows A x + s = b, the first n_eq of them equalities:
+        (status, x, z), or ``None`` if Clarabel failed."""
+        settings = _clarabel_settings(math.inf if time_limit is None else time_limit)
+        cones = [
+            clarabel.ZeroConeT(self._n_eq),
+            clarabel.NonnegativeConeT(A.shape[0] - self._n_eq),
+        ]
+        try:  # a new solver each time: the selected rows, so the sparsity pattern, change
+            sol = clarabel.DefaultSolver(P, q, A, b, cones, settings).solve()
         except Exception:  # a failed backup leaves OSQP's answer in place
-            self._ipm = None
             return None
         status = _CLARABEL_STATUS.get(str(sol.status), "solver_error")
-        x, y = np.asarray(sol.x, dtype=float), np.asarray(sol.z, dtype=float)
+        x, z = np.asarray(sol.x, dtype=float), np.asarray(sol.z, dtype=float)
         if status == "solver_error" or not np.all(np.isfinite(x)):
             return None
-        return status, x, y
+        return status, x, z

@@ -5,6 +5,7 @@ from __future__ import annotations
 import cvxpy as cp
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from planner.qp import PAD_RHS, QPProblem, QPWeights, discrete_model
 
@@ -220,6 +221,91 @@ def test_a_stall_lasts_while_clarabel_rides_coupled_rows(monkeypatch: pytest.Mon
         assert compiled.last_solver == "clarabel"  # one ADMM iteration never suffices
         np.testing.assert_allclose(x.value, expected, atol=1e-6)
     assert compiled.backup_solves == 4
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_backup_with_selected_rows_solves_the_full_problem(seed: int) -> None:
+    """Clarabel on the coupled rows near a reference point, rows added while the solution
+    violates any left out: the optimum of the problem with every row (Clarabel on all rows and
+    CVXPY's own Clarabel solve), whatever the reference."""
+    rng = np.random.default_rng(seed)
+    qp = _filled(rng)
+    h = np.abs(rng.normal(size=(N, CAP))) * 0.05  # many rows close to binding
+    h[:, -1] = PAD_RHS
+    qp.set_safety_rows(qp.safety_matrix(), h)
+    qp.compile()
+    compiled = qp._compiled
+    P, q, A, _, upper = compiled.problem_data()
+    full = compiled._clarabel(P, q, A, upper, None)
+    assert full is not None and compiled.backup_rounds == 1
+    qp.problem.solve(solver=cp.CLARABEL)
+    if full[0] == "infeasible":  # tight random rows: then so is every relaxation tried
+        assert qp.problem.status == "infeasible"
+        for reference in (np.zeros(len(full[1])), rng.normal(size=len(full[1]))):
+            assert compiled._clarabel(P, q, A, upper, None, reference)[0] == "infeasible"
+        return
+    assert full[0] == "optimal"
+    x_cvxpy = np.concatenate([qp.z.value.ravel(order="F"), qp.w_flat.value])  # CVXPY: column-major
+    offsets = {v.name(): compiled.prog.var_id_to_col[v.id] for v in compiled.variables}
+    z_cols = offsets["z"] + np.arange(qp.z.size)
+    w_cols = offsets["w"] + np.arange(qp.w_flat.size)
+    # references: far from the optimum (rows left out that bind) and the optimum itself
+    for reference in (np.zeros(len(full[1])), rng.normal(size=len(full[1])), full[1]):
+        rounds = compiled.backup_rounds
+        status, x, y = compiled._clarabel(P, q, A, upper, None, reference)
+        assert status == "optimal"
+        np.testing.assert_allclose(x, full[1], atol=1e-5)
+        np.testing.assert_allclose(x[np.concatenate([z_cols, w_cols])], x_cvxpy, atol=1e-5)
+        assert np.all(A @ x <= upper + 1e-6)
+        # its dual is OSQP's: P x + q + Aᵀ y = 0
+        Pf = P + sp.triu(P, 1).T
+        np.testing.assert_allclose(Pf @ x + q + A.T @ y, 0.0, atol=1e-5)
+        assert compiled.backup_rounds > rounds
+
+
+def test_the_backup_needs_more_rounds_when_binding_rows_were_left_out() -> None:
+    """With the zero vector as reference every safety row (slack 0.3 > BACKUP_SLACK there) is
+    left out; those that bind at the optimum come back in a second round."""
+    import planner.qp as qp_module
+
+    qp = _filled(np.random.default_rng(8))
+    G = np.zeros((N, CAP, 2 * n))
+    for j in range(2):  # |q̇_1|, |q̇_2| ≤ 0.3 at every step: slack 0.3 at z = 0
+        G[:, 2 * j, n + j] = 1.0
+        G[:, 2 * j + 1, n + j] = -1.0
+    h = np.full((N, CAP), PAD_RHS)
+    h[:, :4] = 0.3
+    qp.set_safety_rows(G, h)
+    qp.params["a_pe"].value = np.array([20.0, 0.0, 0.0])  # the goal pulls far away
+    qp.compile()
+    compiled = qp._compiled
+    P, q, A, _, upper = compiled.problem_data()
+    full = compiled._clarabel(P, q, A, upper, None)
+    reference = np.zeros(len(full[1]))
+    assert qp_module.BACKUP_SLACK < 0.3
+    rounds = compiled.backup_rounds
+    status, x, _ = compiled._clarabel(P, q, A, upper, None, reference)
+    assert status == "optimal" and compiled.backup_rounds - rounds >= 2
+    # (a cost of order 1e4 here: Clarabel's relative tolerances allow ~1e-5 on x; a wrong
+    # active set would be off by tenths)
+    np.testing.assert_allclose(x, full[1], atol=1e-4)
+    assert np.min(np.abs(A @ x - upper)[compiled._coupled]) < 1e-6  # a safety row binds
+
+
+def test_an_infeasible_selection_proves_the_problem_infeasible() -> None:
+    """Rows kept by the selection that contradict the bounds: infeasible, no more rounds."""
+    qp = _filled(np.random.default_rng(9))
+    G = np.zeros((N, CAP, 2 * n))
+    G[:, 0, 0] = 1.0  # q_1 ≤ −5 at every step, against |z| ≤ 1: slack < 0 at any reference
+    h = np.full((N, CAP), PAD_RHS)
+    h[:, 0] = -5.0
+    qp.set_safety_rows(G, h)
+    qp.compile()
+    compiled = qp._compiled
+    P, q, A, _, upper = compiled.problem_data()
+    result = compiled._clarabel(P, q, A, upper, None, np.zeros(A.shape[1]))
+    assert result is not None and result[0] == "infeasible"
+    assert compiled.backup_rounds == 1
 
 
 def test_osqp_infeasibility_is_not_second_guessed() -> None:
