@@ -145,6 +145,9 @@ class BenchConfig:
         quick: label only (shown in the report).
         realtime: also run every QP/QPS case with the real-time deadline T_c·Δt per replan
             (``RunOptions(realtime=True)``, rows "QP rt" / "QPS rt").
+        repeats: runs of every QP/QPS case (without deadline); the table shows the run with
+            the median mean replan time and lists every run's mean and p99 (the machine is
+            shared: a run can be slowed as a whole, e.g. 1.5× at the same iteration counts).
     """
 
     scenarios: tuple[str, ...] = SCENARIOS
@@ -156,11 +159,12 @@ class BenchConfig:
     micro_scenario: str | None = MICRO_SCENARIO
     quick: bool = False
     realtime: bool = True
+    repeats: int = 3
 
     @classmethod
     def quick_mode(cls) -> BenchConfig:
         """About a minute: QP/QPS capped at 45 steps, NLP at 3 replans or 4 s per scenario."""
-        return cls(max_steps=45, nlp_replans=3, nlp_budget_s=4.0, reps=30, quick=True)
+        return cls(max_steps=45, nlp_replans=3, nlp_budget_s=4.0, reps=30, quick=True, repeats=1)
 
 
 # -- measuring one run ------------------------------------------------------------------------
@@ -266,6 +270,9 @@ class CaseResult:
     S_a: float = 1.0
     thesis: ThesisRow | None = None
     capture: Capture | None = field(default=None, repr=False)
+    runs_mean_ms: tuple[float, ...] = ()  # every repetition's mean (this row: the median one)
+    runs_p99_ms: tuple[float, ...] = ()  # ... and p99, in the same order
+    runs_agree: bool = True  # every repetition had the same steps to goal and max SI
 
     @property
     def p99_budget(self) -> float:
@@ -607,6 +614,17 @@ def machine_line(info: dict[str, str]) -> str:
     )
 
 
+def median_run(runs: Sequence[CaseResult]) -> CaseResult:
+    """The run with the median mean replan time (the lower middle one of an even number), with
+    every run's mean and p99 attached in run order."""
+    order = sorted(range(len(runs)), key=lambda i: runs[i].mean_ms)
+    chosen = runs[order[(len(runs) - 1) // 2]]
+    chosen.runs_mean_ms = tuple(r.mean_ms for r in runs)
+    chosen.runs_p99_ms = tuple(r.p99_ms for r in runs)
+    chosen.runs_agree = len({(r.steps_to_goal, round(r.max_si, 9)) for r in runs}) == 1
+    return chosen
+
+
 def run_bench(config: BenchConfig, progress: Callable[[str], None] | None = None) -> BenchReport:
     """Every case of the grid, then the micro-benchmarks on the captured QP replan."""
     t0 = time.perf_counter()
@@ -617,18 +635,22 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] | None = None
         for form in config.formulations:
             say(f"{name} {form} ...")
             nlp = form == "nlp"
-            case = run_case(
-                name,
-                form,
-                max_steps=config.max_steps,
-                max_replans=config.nlp_replans if nlp else None,
-                time_budget_s=config.nlp_budget_s if nlp else None,
-                capture=form == "qp" and name == config.micro_scenario,
-                progress=progress,
-            )
+            runs = [
+                run_case(
+                    name,
+                    form,
+                    max_steps=config.max_steps,
+                    max_replans=config.nlp_replans if nlp else None,
+                    time_budget_s=config.nlp_budget_s if nlp else None,
+                    capture=form == "qp" and name == config.micro_scenario and i == 0,
+                    progress=progress,
+                )
+                for i in range(1 if nlp else max(config.repeats, 1))
+            ]
+            case = median_run(runs)
             say(f"{name} {form}: {case.coverage}, mean {case.mean_ms:.2f} ms")
             cases.append(case)
-            capture = case.capture or capture
+            capture = next((r.capture for r in runs if r.capture is not None), capture)
             if config.realtime and not nlp:
                 say(f"{name} {form} real time ...")
                 case = run_case(
@@ -696,6 +718,8 @@ CSV_COLUMNS = (
     "thesis_iterations",
     "thesis_mean_ms",
     "thesis_taylor_ms",
+    "runs_mean_ms",
+    "runs_p99_ms",
 )
 
 TABLE_COLUMNS = (
@@ -738,6 +762,8 @@ def csv_rows(report: BenchReport) -> list[dict[str, Any]]:
             thesis_iterations=t.iterations if t else None,
             thesis_mean_ms=1e3 * t.mean_s if t else None,
             thesis_taylor_ms=1e3 * t.taylor_s if t and t.taylor_s is not None else None,
+            runs_mean_ms=";".join(f"{x:.3f}" for x in c.runs_mean_ms) or None,
+            runs_p99_ms=";".join(f"{x:.3f}" for x in c.runs_p99_ms) or None,
         )
         rows.append({k: row.get(k) for k in CSV_COLUMNS})
     return rows
@@ -809,7 +835,12 @@ def targets(report: BenchReport) -> list[tuple[str, bool | None, str]]:
         if c is None:
             out.append((what, None, "not run"))
         else:
-            out.append((what, c.mean_ms <= limit, f"{c.mean_ms:.2f} ms"))
+            runs = (
+                f"; runs {', '.join(f'{x:.2f}' for x in c.runs_mean_ms)}"
+                if len(c.runs_mean_ms) > 1
+                else ""
+            )
+            out.append((what, c.mean_ms <= limit, f"{c.mean_ms:.2f} ms{runs}"))
     qp_cases = [c for c in report.cases if c.formulation != "nlp" and not c.realtime]
     rt_cases = [c for c in report.cases if c.realtime]
     for group, label in ((qp_cases, ""), (rt_cases, " with the real-time deadline")):
@@ -818,12 +849,23 @@ def targets(report: BenchReport) -> list[tuple[str, bool | None, str]]:
         over = [f"{c.scenario} {c.formulation.upper()}" for c in group if c.p99_budget > 1]
         worst = max(group, key=lambda c: c.p99_budget)
         unsafe = [f"{c.scenario} {c.formulation.upper()}" for c in group if c.max_si > c.S_a + 1e-3]
+        single = max(
+            ((p / c.budget_ms, c) for c in group for p in c.runs_p99_ms if len(c.runs_p99_ms) > 1),
+            key=lambda pc: pc[0],
+            default=None,
+        )
         out.append(
             (
                 f"every QP/QPS p99 replan ≤ T_c·Δt{label}",
                 not over,
                 f"worst {worst.scenario} {worst.formulation.upper()} {worst.p99_budget:.2f}×"
                 + (f"; over: {', '.join(over)}" if over else "")
+                + (
+                    f"; worst single run {single[1].scenario} {single[1].formulation.upper()} "
+                    f"{single[0]:.2f}×"
+                    if single is not None
+                    else ""
+                )
                 + (f"; SI above S_a + 1e-3 in {', '.join(unsafe)}" if unsafe else ""),
             )
         )
@@ -922,6 +964,36 @@ def render_markdown(report: BenchReport) -> str:
             f"max |u_fast − u_plain| = {o['max_du']:.1e} rad/s² (the fast path's first solve "
             "against CVXPY's own, warm-started).",
         ]
+    repeated = [c for c in report.cases if len(c.runs_mean_ms) > 1]
+    if repeated:
+        parts += [
+            "",
+            f"## Repetitions ({len(repeated[0].runs_mean_ms)} runs of every QP/QPS case)",
+            "",
+            "The table shows the run with the median mean replan time; every run, in order. "
+            + (
+                "Every run of a case had the same steps to goal and max SI: only the clock differs."
+                if all(c.runs_agree for c in repeated)
+                else "Steps to goal or max SI differed between runs of: "
+                + ", ".join(
+                    f"{c.scenario} {c.formulation.upper()}" for c in repeated if not c.runs_agree
+                )
+                + "."
+            ),
+            "",
+            _md_table(
+                ("scenario", "form.", "mean ms of the runs", "p99 / T_c·Δt of the runs"),
+                [
+                    [
+                        c.scenario,
+                        c.formulation.upper(),
+                        ", ".join(_num(x) for x in c.runs_mean_ms),
+                        ", ".join(_num(x / c.budget_ms) for x in c.runs_p99_ms),
+                    ]
+                    for c in repeated
+                ],
+            ),
+        ]
     parts += ["", "## Targets", ""]
     for what, met, figure in targets(report):
         verdict = "not measured" if met is None else ("met" if met else "NOT met")
@@ -948,6 +1020,17 @@ def write_report(report: BenchReport, out: Path) -> tuple[Path, Path]:
 # -- command line -----------------------------------------------------------------------------
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer ≥ 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 1, got {value}")
+    return value
+
+
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="about a minute: capped runs")
     p.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder")
@@ -955,6 +1038,12 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         "--scenarios", nargs="+", choices=SCENARIOS, default=None, help="subset of scenarios"
     )
     p.add_argument("--formulations", nargs="+", choices=FORMULATIONS, default=None, help="subset")
+    p.add_argument(
+        "--repeats",
+        type=_positive_int,
+        default=None,
+        help="runs of every QP/QPS case; the table shows the median one (default 3, --quick 1)",
+    )
     p.add_argument(
         "--no-realtime",
         action="store_true",
@@ -979,6 +1068,8 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         changes["formulations"] = tuple(args.formulations)
     if args.no_realtime:
         changes["realtime"] = False
+    if args.repeats is not None:
+        changes["repeats"] = args.repeats
     return BenchConfig(**{**asdict(cfg), **changes})
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ def report() -> bench.BenchReport:
         reps=2,
         micro_scenario="two_link_rrc",
         quick=True,
+        repeats=2,
     )
     return bench.run_bench(cfg)
 
@@ -89,15 +91,17 @@ def test_outputs(report: bench.BenchReport, tmp_path: Path) -> None:
     md = md_path.read_text(encoding="utf-8")
     header = "| " + " | ".join(bench.TABLE_COLUMNS) + " |"
     assert header in md
-    rows = [line for line in md.splitlines() if line.startswith("| two_link_rrc |")]
-    assert len(rows) == 5
+    lines = [line for line in md.splitlines() if line.startswith("| two_link_rrc |")]
+    rows = [r for r in lines if r.count("|") == len(bench.TABLE_COLUMNS) + 1]
+    assert len(rows) == 5 and len(lines) == 7  # the main table, then the QP/QPS repetitions
     assert sum("| QP rt |" in r for r in rows) == 1 and sum("| QPS rt |" in r for r in rows) == 1
-    assert all(r.count("|") == len(bench.TABLE_COLUMNS) + 1 for r in rows)
     qp_row = next(r for r in rows if "| QP |" in r)
     assert "96 (96)" in qp_row and "64 (64)" in qp_row and "128 (128)" in qp_row
     assert "(8.2)" in qp_row  # the dissertation's 0.0082 s
     assert "Machine:" in md and "cvxpy" in md and "osqp" in md
     assert "## Targets" in md and "Analytic vs numerical" in md and "CVXPY overhead" in md
+    assert "## Repetitions (2 runs of every QP/QPS case)" in md
+    assert "Every run of a case had the same steps to goal and max SI" in md
     with csv_path.open(encoding="utf-8") as fh:
         data = list(csv.DictReader(fh))
     assert tuple(data[0]) == bench.CSV_COLUMNS
@@ -106,6 +110,28 @@ def test_outputs(report: bench.BenchReport, tmp_path: Path) -> None:
     qp = next(d for d in data if d["formulation"] == "qp")
     assert float(qp["mean_ms"]) > 0 and float(qp["thesis_mean_ms"]) == pytest.approx(8.2)
     assert int(qp["n_variables"]) == 96 and qp["thesis_inequalities"] == "128"
+    assert len(qp["runs_mean_ms"].split(";")) == 2
+    assert float(qp["mean_ms"]) == pytest.approx(
+        min(map(float, qp["runs_mean_ms"].split(";"))), abs=1e-3
+    )
+
+
+def test_the_median_run_is_shown_with_every_run_attached(report: bench.BenchReport) -> None:
+    """Of the repetitions of a QP/QPS case the row is the median one by mean replan time (the
+    lower middle of an even number); NLP rows run once, rt rows once outside the repetitions."""
+    base = next(c for c in report.cases if c.formulation == "qp" and not c.realtime)
+    runs = [replace(base, mean_ms=m, p99_ms=2 * m, runs_mean_ms=()) for m in (5.0, 3.0, 9.0, 4.0)]
+    chosen = bench.median_run(runs[:3])
+    assert chosen.mean_ms == 5.0 and chosen.runs_mean_ms == (5.0, 3.0, 9.0)
+    assert chosen.runs_p99_ms == (10.0, 6.0, 18.0) and chosen.runs_agree
+    assert bench.median_run(runs).mean_ms == 4.0  # lower middle of 3, 4, 5, 9
+    runs[1] = replace(runs[1], max_si=base.max_si + 0.5)
+    assert not bench.median_run(runs[:3]).runs_agree
+    for c in report.cases:
+        expected = 0 if c.realtime else (1 if c.formulation == "nlp" else 2)
+        assert len(c.runs_mean_ms) == expected and len(c.runs_p99_ms) == expected
+    figures = dict((t[0], t[2]) for t in bench.targets(report))
+    assert "worst single run" in figures["every QP/QPS p99 replan ≤ T_c·Δt"]
 
 
 def test_thesis_reference_data() -> None:
@@ -132,6 +158,14 @@ def test_register_adds_the_subcommand(tmp_path: Path) -> None:
     cfg = bench.config_from_args(args)
     assert cfg.scenarios == ("itri_hrc",) and cfg.formulations == ("qp",) and not cfg.quick
     assert args.out == Path("runs/bench")
+    assert (
+        cfg.repeats == 3
+        and bench.config_from_args(parser.parse_args(["bench", "--quick"])).repeats == 1
+    )
+    assert bench.config_from_args(parser.parse_args(["bench", "--repeats", "5"])).repeats == 5
+    for bad in ("0", "two"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["bench", "--repeats", bad])
 
 
 def test_fast_path_matches_plain_cvxpy_on_a_real_replan() -> None:
