@@ -230,6 +230,15 @@ def _scaled_rows(
     return -terms.d2, -grad_d2, terms.p - c_msi + margin, terms.grad_p - dc_dd2[..., None] * grad_d2
 
 
+def _normalised_rows(
+    grad: np.ndarray, rhs: np.ndarray, relaxable: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows mᵀz ≤ rhs (and their relaxable back-off) divided by ‖m‖: the same half-spaces, far
+    better conditioned for OSQP (gradients span many orders of magnitude near the agents)."""
+    scale = 1.0 / np.maximum(np.linalg.norm(grad, axis=-1), ROW_NORM_FLOOR)
+    return grad * scale[..., None], rhs * scale, relaxable * scale
+
+
 def _momentum_margin(robot: Robot, pred: AgentPrediction, N: int) -> np.ndarray | float:
     """M_j Φ⁻¹(1 − α) σ_p of (6.44) per (k, j, i), or 0 without chance constraints."""
     if pred.momentum_margin is None:
@@ -487,18 +496,21 @@ class DecisionMaker:
         b_kr ≥ 0 that is zero until the true SI of a solution exceeded S_a in that row.
         """
         N = self.config.N
-        rhs = bound - self._margin - c + np.einsum("krc,kc->kr", grad, z_lin)
-        relaxable = self._relaxable(N) + self._margin  # back-offs are soft, the rows hard
-        # Each row divided by the norm of its gradient: the same half-space, far better
-        # conditioned for OSQP (gradients span many orders of magnitude near the agents).
-        scale = 1.0 / np.maximum(np.linalg.norm(grad, axis=-1), ROW_NORM_FLOOR)
-        grad, rhs, relaxable = grad * scale[..., None], rhs * scale, relaxable * scale
         if self.config.formulation == "qp":
+            grad, rhs, relaxable = _normalised_rows(
+                grad, bound - self._margin - c + np.einsum("krc,kc->kr", grad, z_lin),
+                self._relaxable(N) + self._margin,
+            )  # fmt: skip
             self.qp.set_safety_rows(grad, rhs, relaxable)
             return N * self.n_rows
         P = self.n_pairs
-        split = [(rows[rows < P], rows[rows >= P]) for rows in self._selected]
-        need = tuple(max((len(part[i]) for part in split), default=0) for i in (0, 1))
+        counts = [len(rows) for rows in self._selected]
+        ks = np.repeat(np.arange(N), counts)
+        rs = np.concatenate(self._selected).astype(int) if ks.size else np.zeros(0, int)
+        order = np.lexsort((rs, ks))  # by step, then row: distance rows before momentum rows
+        ks, rs = ks[order], rs[order]
+        momentum = rs >= P
+        need = tuple(int(np.bincount(ks[momentum == m], minlength=1).max()) for m in (0, 1))
         cap = list(self._capacity)
         if need[0] > cap[0] or need[1] > cap[1]:  # grow once (one new canonicalisation)
             for i in (0, 1):
@@ -508,17 +520,23 @@ class DecisionMaker:
             self.qp = self._build(*self._capacity)
             self._soft = self._build_soft(*self._capacity)
             self.rebuilds += 1
+        # only the selected rows: (4.20) with the back-off, normalised (as for the full QP)
+        g_sel, rhs_sel, relax_sel = _normalised_rows(
+            grad[ks, rs],
+            bound[ks, rs] - self._margin[ks, rs] - c[ks, rs]
+            + np.einsum("mc,mc->m", grad[ks, rs], z_lin[ks]),
+            self._relaxable(N)[ks, rs] + self._margin[ks, rs],
+        )  # fmt: skip
+        # slot of each row in its step's block: distance rows from 0, momentum rows from cap[0]
+        group = 2 * ks + momentum
+        first = np.searchsorted(group, group)  # group is non-decreasing
+        slots = np.arange(len(ks)) - first + np.where(momentum, cap[0], 0)
         G = np.zeros((N, cap[0] + cap[1], grad.shape[-1]))
         h = np.full((N, cap[0] + cap[1]), PAD_RHS)
         b = np.zeros((N, cap[0] + cap[1]))
-        for k, (dist, mom) in enumerate(split):  # ≤ 2N short fancy-index copies
-            for rows, start in ((dist, 0), (mom, cap[0])):
-                slots = slice(start, start + len(rows))
-                G[k, slots] = grad[k, rows]
-                h[k, slots] = rhs[k, rows]
-                b[k, slots] = relaxable[k, rows]
+        G[ks, slots], h[ks, slots], b[ks, slots] = g_sel, rhs_sel, relax_sel
         self.qp.set_safety_rows(G, h, b)
-        return int(sum(len(r) for r in self._selected))
+        return len(ks)
 
     def _shift_selection(self) -> None:
         """Move the almost-active rows T_c steps earlier; new tail steps inherit the last one."""
