@@ -521,10 +521,11 @@ class DecisionMaker:
             self._soft = self._build_soft(*self._capacity)
             self.rebuilds += 1
         # only the selected rows: (4.20) with the back-off, normalised (as for the full QP)
+        g_sel = grad[ks, rs]
         g_sel, rhs_sel, relax_sel = _normalised_rows(
-            grad[ks, rs],
+            g_sel,
             bound[ks, rs] - self._margin[ks, rs] - c[ks, rs]
-            + np.einsum("mc,mc->m", grad[ks, rs], z_lin[ks]),
+            + np.einsum("mc,mc->m", g_sel, z_lin[ks]),
             self._relaxable(N)[ks, rs] + self._margin[ks, rs],
         )  # fmt: skip
         # slot of each row in its step's block: distance rows from 0, momentum rows from cap[0]
