@@ -46,6 +46,8 @@ from typing import Any
 
 import numpy as np
 
+from app.noise_cli import positive_int
+
 SCENARIOS = ("two_link_hrc", "two_link_rrc", "itri_hrc", "itri_rrc")
 FORMULATIONS = ("nlp", "qp", "qps")
 MICRO_SCENARIO = "itri_hrc"
@@ -1020,17 +1022,6 @@ def write_report(report: BenchReport, out: Path) -> tuple[Path, Path]:
 # -- command line -----------------------------------------------------------------------------
 
 
-def _positive_int(text: str) -> int:
-    """argparse type: an integer ≥ 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number ≥ 1, got {value}")
-    return value
-
-
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="about a minute: capped runs")
     p.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder")
@@ -1040,7 +1031,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--formulations", nargs="+", choices=FORMULATIONS, default=None, help="subset")
     p.add_argument(
         "--repeats",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help="runs of every QP/QPS case; the table shows the median one (default 3, --quick 1)",
     )
