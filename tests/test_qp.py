@@ -152,6 +152,7 @@ def test_a_ctrl_c_that_osqp_trapped_reaches_python(monkeypatch: pytest.MonkeyPat
 
     qp = _filled(np.random.default_rng(8))
     assert qp.solve() == "optimal"
+    qp._compiled._stalled = False  # whichever solver finished that QP, the next goes to OSQP
     solver = qp._compiled.solver
     real = solver.solve
 
