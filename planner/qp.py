@@ -61,6 +61,11 @@ OSQP_SETTINGS: dict[str, float | int | bool] = {
     # it the median ADMM iterations per replan about halve (two_link_hrc QP 412 -> 188, itri_hrc
     # QP 100 -> 50) with the same goals and max SI on the 8 candidate-1 runs of the matrix.
     "check_dualgap": False,
+    # OSQP's default (0) times its rho updates by a fraction of the measured setup time, so its
+    # iterates, and which QPs Clarabel gets, depend on the machine's load (a fresh-clone CI run
+    # sent a test's QP to Clarabel that never went there here). A fixed interval, one update per
+    # termination check, makes every solve and run repeat exactly.
+    "adaptive_rho_interval": 25,
 }
 # Clarabel's own tolerances are 1e-8; 1e-7 on feasibility and gap is ample for a plan that is
 # verified on the true SI and rolled out exactly afterwards, and saves a few IPM iterations.
