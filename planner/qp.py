@@ -61,10 +61,10 @@ OSQP_SETTINGS: dict[str, float | int | bool] = {
     # it the median ADMM iterations per replan about halve (two_link_hrc QP 412 -> 188, itri_hrc
     # QP 100 -> 50) with the same goals and max SI on the 8 candidate-1 runs of the matrix.
     "check_dualgap": False,
-    # OSQP's default (0) times its rho updates by a fraction of the measured setup time, so its
-    # iterates, and which QPs Clarabel gets, depend on the machine's load (a fresh-clone CI run
-    # sent a test's QP to Clarabel that never went there here). A fixed interval, one update per
-    # termination check, makes every solve and run repeat exactly.
+    # OSQP's default (0) derives the interval of its rho updates from its measured setup time
+    # (adaptive_rho_fraction), so its iterates, and which QPs Clarabel gets, could depend on the
+    # machine and its load. A fixed interval, one update per termination check, makes a solve
+    # depend on its data alone; over the 16 runs of the scenario matrix the outcomes are the same.
     "adaptive_rho_interval": 25,
 }
 # Clarabel's own tolerances are 1e-8; 1e-7 on feasibility and gap is ample for a plan that is

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import signal
+
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -162,8 +164,14 @@ def test_a_ctrl_c_that_osqp_trapped_reaches_python(monkeypatch: pytest.MonkeyPat
         return res
 
     monkeypatch.setattr(solver, "solve", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        qp.solve()
+    # Python's own Ctrl+C handler, whatever this process inherited (a shell starting a job in
+    # the background hands it SIGINT ignored, and then no Ctrl+C can reach it anyway)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            qp.solve()
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_an_unconverged_osqp_solve_is_finished_by_clarabel(monkeypatch: pytest.MonkeyPatch) -> None:
