@@ -664,7 +664,7 @@ class DecisionMaker:
         else:
             t0 = time.perf_counter()
             result_z, result_u, max_si, fallback = self._fallback(
-                z0, pred, evade=not late, time_limit=_time_left(deadline), unverified=best
+                z0, pred, evade=not late, time_limit=_time_left(deadline)
             )
             solve_s += time.perf_counter() - t0
             status = f"{status}->{fallback}"
@@ -714,21 +714,13 @@ class DecisionMaker:
         *,
         evade: bool = True,
         time_limit: float | None = None,
-        unverified: tuple[np.ndarray, np.ndarray, float, np.ndarray] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, float, str]:
         """No verified plan: keep the previous plan if it is still safe; otherwise take the
-        safest, by the worst predicted SI, of the previous plan (continued by braking), braking
-        at the largest deceleration the limits allow, the evasive plan of the soft-constrained
-        QP (least violation of the same rows; not tried when ``evade`` is False: the replan's
-        time is up) and ``unverified``, the best plan this replan's own passes produced (a
-        :meth:`_candidate`; it counts as evasive, since it too only exceeds S_a least). Ties go
-        to braking."""
+        safer (by the predicted SI) of braking at the largest deceleration the limits allow
+        and the evasive plan of the soft-constrained QP (least violation of the same rows;
+        not tried when ``evade`` is False: the replan's time is up)."""
         cfg, n = self.config, self.robot.n
         S_a = cfg.safety.S_a
-        z_b, u_b, worst_b, _ = self._candidate(
-            z0, brake_inputs(z0[n:], self.robot.acc_limit, cfg.dt, cfg.N), pred
-        )
-        options = [(worst_b, "brake", z_b, u_b)]
         if self.prev is not None:
             z_prev, u_prev = self.prev
             u = u_prev[cfg.Tc :]
@@ -736,14 +728,13 @@ class DecisionMaker:
             z, u, worst, _ = self._candidate(z0, np.concatenate([u, tail]), pred)
             if worst <= S_a + cfg.violation_tol:
                 return z, u, worst, "kept_previous"
-            options.append((worst, "kept_previous", z, u))
-        if unverified is not None:
-            options.append((unverified[2], "evade", unverified[0], unverified[1]))
+        z_b, u_b, worst_b, _ = self._candidate(
+            z0, brake_inputs(z0[n:], self.robot.acc_limit, cfg.dt, cfg.N), pred
+        )
         soft = self._evade(z0, pred, time_limit) if evade else None
-        if soft is not None:
-            options.append((soft[2], "evade", soft[0], soft[1]))
-        worst, kind, z, u = min(options, key=lambda option: option[0])  # first of equals
-        return z, u, worst, kind
+        if soft is not None and soft[2] < worst_b:
+            return soft[0], soft[1], soft[2], "evade"
+        return z_b, u_b, worst_b, "brake"
 
     def _evade(
         self, z0: np.ndarray, pred: AgentPrediction, time_limit: float | None = None

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from planner.agents import AgentPrediction
-from planner.decision import BOUND_INSET, DecisionMaker, brake_inputs, rollout, saturate_inputs
+from planner.decision import BOUND_INSET, DecisionMaker, rollout, saturate_inputs
 from planner.qp import discrete_model
 from planner.safety import SafetyParams, evaluate
 from planner.scenario import load_scenario
@@ -284,42 +284,6 @@ def test_lookahead_rows_linearise_the_parked_robot_against_the_nearest_agents(
     assert G.shape == (dm.n_lookahead, n) == G_ref.shape
     np.testing.assert_allclose(G, G_ref, atol=1e-5)
     np.testing.assert_allclose(h, h_ref, atol=1e-5)
-
-
-def test_the_fallback_follows_the_safest_plan_it_has(monkeypatch: pytest.MonkeyPatch) -> None:
-    """No verified plan: a previous plan still within S_a is kept; otherwise the fallback takes
-    the lowest worst predicted SI of braking, the previous plan continued, the replan's own best
-    plan and the evasive plan (ties: braking). Regression: a late replan braked at SI 1.91
-    although continuing the previous plan predicted 1.09."""
-    sim = _sim("two_link_hrc", "qp")
-    sim.run(30)
-    dm, z0, pred, n = sim.decision, sim.z, sim.prediction, sim.robot.n
-    assert dm.prev is not None and np.abs(z0[n:]).max() > 0.1  # moving, with a plan to keep
-    brake_u = brake_inputs(z0[n:], sim.robot.acc_limit, dm.config.dt, dm.config.N)
-    original = dm._candidate
-    worst_of = {"brake": 2.0, "other": 1.5}
-
-    def candidate(z0_, u, pred_):  # type: ignore[no-untyped-def]
-        z, u_sat, _worst, g = original(z0_, u, pred_)
-        return z, u_sat, worst_of["brake" if np.array_equal(u, brake_u) else "other"], g
-
-    monkeypatch.setattr(dm, "_candidate", candidate)
-    z, _u, worst, kind = dm._fallback(z0, pred, evade=False)
-    assert (kind, worst) == ("kept_previous", 1.5)
-    np.testing.assert_allclose(z[: dm.config.N - dm.config.Tc], dm.prev[0][dm.config.Tc :])
-    worst_of["other"] = 2.5
-    assert dm._fallback(z0, pred, evade=False)[2:] == (2.0, "brake")
-    own = original(z0, np.zeros_like(brake_u), pred)
-    z, _u, worst, kind = dm._fallback(z0, pred, evade=False, unverified=(*own[:2], 1.2, own[3]))
-    assert (kind, worst) == ("evade", 1.2) and z is own[0]
-    tie = (*own[:2], 2.0, own[3])
-    assert dm._fallback(z0, pred, evade=False, unverified=tie)[3] == "brake"
-    soft = (own[0].copy(), own[1], 1.1)
-    monkeypatch.setattr(dm, "_evade", lambda *a, **k: soft)
-    z, _u, worst, kind = dm._fallback(z0, pred, unverified=(*own[:2], 1.2, own[3]))
-    assert (kind, worst) == ("evade", 1.1) and z is soft[0]
-    worst_of["other"] = dm.config.safety.S_a  # within S_a: kept outright, before anything else
-    assert dm._fallback(z0, pred, unverified=(*own[:2], 0.1, own[3]))[3] == "kept_previous"
 
 
 def test_the_nlp_falls_back_without_a_soft_twin() -> None:
