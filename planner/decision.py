@@ -68,7 +68,8 @@ class PlannerConfig:
         lookahead_samples: times at which that extrapolation is sampled (evenly, ending at
             N + lookahead_steps).
         deadline_s: real-time budget of one replan (T_c·Δt in the browser demo), or ``None``
-            (no limit: deterministic runs). Each solve gets what is left of it; once it is
+            (no limit: deterministic runs). Each solve gets what is left of it (OSQP leaves
+            a Clarabel backup its time, :data:`planner.qp.BACKUP_COST_ITERS`); once it is
             spent no further pass starts and the evasive solve is skipped, so a late replan
             ends with the best verified plan or a fallback instead of overrunning.
     """

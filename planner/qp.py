@@ -100,6 +100,13 @@ ACTIVE_DUAL = 1e-6  # a row is active when its dual exceeds this (relative to th
 # 17 of 216 rows kept (median), one round each, 1.8 ms per backup with its setup against 4.6 ms
 # for all rows, solutions within 1.1e-4 of the full problem's.
 BACKUP_SLACK = 0.1
+# Under a time limit (real-time replans) OSQP stops early enough to leave Clarabel the time of a
+# backup: on itri_rrc a stalled OSQP spent its 300 iterations in about 7.5 of the 10 ms budget,
+# and Clarabel then had no time left to finish the QP. The time kept is the last backup's
+# duration, before the first backup BACKUP_COST_ITERS times OSQP's last time per iteration (one
+# Clarabel solve costs about 130-210 ADMM iterations, see max_iter above).
+BACKUP_COST_ITERS = 200
+MIN_OSQP_S = 1e-4
 BACKUP_ROW_TOL = 1e-6
 BACKUP_ROUNDS = 3
 
@@ -467,6 +474,8 @@ class CompiledOSQP:
         self._coupled = np.flatnonzero(nnz_per_row[n_eq:] > 1) + n_eq  # inequality rows
         self._x_last: np.ndarray | None = None  # the last usable solution (any solver)
         self.backup_rounds = 0  # Clarabel solves of the backups so far (≥ backup_solves)
+        self._backup_s: float | None = None  # duration of the last backup (s)
+        self._iteration_s = 0.0  # OSQP's last solve time per iteration (s)
 
     def _vector(self) -> np.ndarray:
         prog = self.prog
@@ -515,10 +524,14 @@ class CompiledOSQP:
             status, x = "user_limit", None
             self.last_iterations = 0
         else:
-            status, x = self._osqp(P, q, A, lower, upper, limit)
+            # under a time limit OSQP leaves Clarabel the time of a backup (BACKUP_COST_ITERS)
+            osqp_limit = max(limit - self._backup_reserve(), MIN_OSQP_S) if limit else 0.0
+            status, x = self._osqp(P, q, A, lower, upper, osqp_limit)
         left = None if not limit else limit - (time.perf_counter() - t_start)
         if status in _NEEDS_BACKUP and (left is None or left > 0):
+            t_backup = time.perf_counter()
             backup = self._clarabel(P, q, A, upper, left, x if x is not None else self._x_last)
+            self._backup_s = time.perf_counter() - t_backup
             if backup is not None:
                 status, x, y = backup
                 self.last_solver = "clarabel"
@@ -558,9 +571,17 @@ class CompiledOSQP:
             # back to Python (KeyboardInterrupt in the main thread), whichever thread solved
             signal.raise_signal(signal.SIGINT)
         self.last_iterations = int(res.info.iter)
+        self._iteration_s = float(res.info.solve_time) / max(self.last_iterations, 1)
         self.last_solver = "osqp"
         x = res.x if np.all(np.isfinite(res.x)) else None
         return _STATUS.get(res.info.status, "solver_error"), x
+
+    def _backup_reserve(self) -> float:
+        """Time (s) OSQP leaves to a Clarabel backup under a time limit: the last backup's
+        duration, before the first one BACKUP_COST_ITERS of OSQP's iterations."""
+        if self._backup_s is not None:
+            return self._backup_s
+        return BACKUP_COST_ITERS * self._iteration_s
 
     def _write(self, x: np.ndarray | None) -> None:
         """Variable values from the solver's x (``None``: clear them)."""

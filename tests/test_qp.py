@@ -232,6 +232,40 @@ def test_a_stall_lasts_while_clarabel_rides_coupled_rows(monkeypatch: pytest.Mon
     assert compiled.backup_solves == 4
 
 
+def test_under_a_time_limit_osqp_leaves_clarabel_the_time_of_a_backup() -> None:
+    """With a time limit OSQP stops early enough for a Clarabel backup to finish: before the
+    first backup it leaves BACKUP_COST_ITERS of its last time per iteration, afterwards the
+    last backup's duration; without a time limit it has none."""
+    from planner.qp import BACKUP_COST_ITERS, OSQP_SETTINGS, CompiledOSQP
+
+    x, c = cp.Variable(2), cp.Parameter(2)
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [x >= -10, x <= 10])  # no stall
+    compiled = CompiledOSQP(problem, dict(OSQP_SETTINGS))
+    limits: list[float] = []
+    osqp_solve = compiled._osqp
+
+    def spy(*args: object) -> tuple[str, np.ndarray | None]:
+        limits.append(float(args[-1]))  # type: ignore[arg-type]
+        return osqp_solve(*args)  # type: ignore[arg-type]
+
+    compiled._osqp = spy  # type: ignore[method-assign]
+    c.value = np.array([1.0, 2.0])
+    assert compiled.solve() == "optimal" and limits[-1] == 0.0
+    per_iteration = compiled._iteration_s
+    assert per_iteration > 0
+    c.value = np.array([1.5, 2.0])
+    assert compiled.solve(time_limit=1.0) == "optimal"
+    assert limits[-1] == pytest.approx(1.0 - BACKUP_COST_ITERS * per_iteration, rel=1e-12)
+    compiled.solver.update_settings(max_iter=1)  # OSQP cannot finish: a backup
+    c.value = np.array([-1.0, 2.0])
+    assert compiled.solve(time_limit=1.0) == "optimal" and compiled.last_solver == "clarabel"
+    backup = compiled._backup_s
+    assert backup is not None and 0 < backup < 1.0
+    c.value = np.array([-1.5, 2.0])
+    compiled.solve(time_limit=1.0)
+    assert limits[-1] == pytest.approx(1.0 - backup, rel=1e-12)
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_the_backup_with_selected_rows_solves_the_full_problem(seed: int) -> None:
     """Clarabel on the coupled rows near a reference point, rows added while the solution
