@@ -176,13 +176,12 @@ def saturate_inputs(
 
 
 def brake_inputs(qd: np.ndarray, acc_limit: np.ndarray, dt: float, N: int) -> np.ndarray:
-    """Largest deceleration the limits allow, ending exactly at rest, (N, n)."""
-    u = np.zeros((N, len(qd)))
-    v = qd.copy()
-    for k in range(N):
-        u[k] = np.clip(-v / dt, -acc_limit, acc_limit)
-        v = v + dt * u[k]
-    return u
+    """Largest deceleration the limits allow, ending exactly at rest, (N, n): the speed falls by
+    acc_limit·Δt per step, |q̇_(k)| = max(|q̇_(0)| − k Δt a, 0), and the last step takes what is
+    left."""
+    steps = np.arange(N + 1, dtype=float)[:, None]
+    v = np.sign(qd) * np.maximum(np.abs(qd) - steps * (dt * acc_limit), 0.0)  # q̇_(0..N)
+    return np.clip(np.diff(v, axis=0) / dt, -acc_limit, acc_limit)
 
 
 # rad, rad/s: the QP's state bounds lie this far inside the limits, so that OSQP's tolerance
@@ -556,8 +555,8 @@ class DecisionMaker:
     def _selection_mask(self) -> np.ndarray:
         """(N, R) True for the rows now selected into the QPS block."""
         mask = np.zeros((self.config.N, self.n_rows), dtype=bool)
-        for k, sel in enumerate(self._selected):
-            mask[k, sel] = True
+        steps = np.repeat(np.arange(self.config.N), [len(sel) for sel in self._selected])
+        mask[steps, np.concatenate(self._selected).astype(int)] = True
         return mask
 
     def _select_from(self, g: np.ndarray, *, union: bool = False) -> None:

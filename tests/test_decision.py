@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from planner.agents import AgentPrediction
-from planner.decision import BOUND_INSET, DecisionMaker, rollout, saturate_inputs
+from planner.decision import BOUND_INSET, DecisionMaker, brake_inputs, rollout, saturate_inputs
 from planner.qp import discrete_model
 from planner.safety import SafetyParams, evaluate
 from planner.scenario import load_scenario
@@ -160,6 +160,28 @@ def test_unavoidable_violation_brakes_within_limits() -> None:
     fallbacks = {r["fallback"] for r in sim.log.replans[-10:]}
     assert fallbacks & {"brake", "evade", "kept_previous"}
     assert speeds[-1] <= speeds[0] + 1e-9  # it slows down instead of pressing on
+
+
+def test_brake_inputs_are_the_stepwise_largest_deceleration() -> None:
+    """brake_inputs against its definition applied step by step (u_(k) = clip(−q̇_(k)/Δt, ±a)):
+    the same inputs, at rest once the speed allows, never past the limits."""
+    rng = np.random.default_rng(3)
+    dt, N = 0.01, 16
+    for _ in range(20):
+        n = int(rng.integers(1, 8))
+        acc = rng.uniform(1.0, 20.0, n)
+        qd = rng.normal(0.0, 1.5, n) * (rng.random(n) > 0.2)  # some joints at rest already
+        v, reference = qd.copy(), np.zeros((N, n))
+        for k in range(N):
+            reference[k] = np.clip(-v / dt, -acc, acc)
+            v = v + dt * reference[k]
+        u = brake_inputs(qd, acc, dt, N)
+        np.testing.assert_allclose(u, reference, rtol=1e-12, atol=1e-9)
+        assert np.all(np.abs(u) <= acc)
+        final = qd + dt * u.sum(axis=0)
+        stoppable = np.abs(qd) <= N * dt * acc
+        np.testing.assert_allclose(final[stoppable], 0.0, atol=1e-12)
+        assert np.all(np.abs(final[~stoppable]) > 0)
 
 
 def test_saturate_inputs_keeps_limits_and_changes_only_what_it_must() -> None:
