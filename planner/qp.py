@@ -106,7 +106,7 @@ BACKUP_SLACK = 0.1
 # duration, before the first backup BACKUP_COST_ITERS times OSQP's last time per iteration (one
 # Clarabel solve costs about 130-210 ADMM iterations, see max_iter above).
 BACKUP_COST_ITERS = 200
-MIN_OSQP_S = 1e-4
+MIN_OSQP_S = 1e-4  # OSQP's time limit never drops below this (nor above the solve's own)
 BACKUP_ROW_TOL = 1e-6
 BACKUP_ROUNDS = 3
 
@@ -525,7 +525,8 @@ class CompiledOSQP:
             self.last_iterations = 0
         else:
             # under a time limit OSQP leaves Clarabel the time of a backup (BACKUP_COST_ITERS)
-            osqp_limit = max(limit - self._backup_reserve(), MIN_OSQP_S) if limit else 0.0
+            floor = min(MIN_OSQP_S, limit)
+            osqp_limit = max(limit - self._backup_reserve(), floor) if limit else 0.0
             status, x = self._osqp(P, q, A, lower, upper, osqp_limit)
         left = None if not limit else limit - (time.perf_counter() - t_start)
         if status in _NEEDS_BACKUP and (left is None or left > 0):
