@@ -47,6 +47,7 @@ from app.noise_cli import (
     positive_int,
     probability,
 )
+from planner.exceptions import EllipsafeError
 
 VIOLATION_TOL = 1e-3
 
@@ -373,6 +374,25 @@ def read_runs(path: Path) -> list[dict[str, Any]]:
 # --------------------------------------------------------------------------------------------
 
 
+#: Seconds to wait for the scheduler given by ``--scheduler``.
+SCHEDULER_TIMEOUT_S = 10.0
+
+
+def scheduler_address(text: str) -> str:
+    """argparse type: a Dask scheduler address, e.g. tcp://host:8786 (a port is required)."""
+    from distributed.comm import parse_address, parse_host_port
+
+    try:
+        scheme, location = parse_address(text)
+        if scheme in ("tcp", "tls"):
+            parse_host_port(location)  # raises without a port
+    except (ValueError, TypeError):
+        raise argparse.ArgumentTypeError(
+            f"expected a Dask scheduler address such as tcp://host:8786, got {text!r}"
+        ) from None
+    return text
+
+
 def run_specs(
     specs: list[dict[str, Any]],
     *,
@@ -387,7 +407,13 @@ def run_specs(
 
     cluster = None
     if scheduler:
-        client = Client(scheduler)
+        try:
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
+        except (OSError, TimeoutError) as exc:
+            raise EllipsafeError(
+                f"--scheduler {scheduler}: no Dask scheduler answered within "
+                f"{SCHEDULER_TIMEOUT_S:g} s ({exc})"
+            ) from None
     else:
         cluster = LocalCluster(
             n_workers=workers,
@@ -474,7 +500,11 @@ def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--alpha", type=probability, default=DEFAULT_ALPHA, help="α of (6.5)")
     p.add_argument("--out", type=Path, default=None, help="output folder (runs/sweep_<scenario>)")
     p.add_argument(
-        "--scheduler", default=None, metavar="ADDRESS", help="existing Dask scheduler address"
+        "--scheduler",
+        type=scheduler_address,
+        default=None,
+        metavar="ADDRESS",
+        help="existing Dask scheduler address (tcp://host:port)",
     )
     p.add_argument(
         "--workers", type=positive_int, default=2, help="LocalCluster worker processes (2)"
@@ -548,13 +578,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m app.sweep …``: the same as ``ellipsafe sweep …``."""
-    from app import sweep as module  # by reference, so that Dask pickles app.sweep.run_one
+    """``python -m app.sweep …``: the same as ``ellipsafe sweep …`` (same messages and exit
+    codes; the sweep runs from the imported :mod:`app.sweep`, so that Dask pickles its
+    ``run_one`` by reference, not from ``__main__``)."""
+    import sys
 
-    parser = argparse.ArgumentParser(prog="ellipsafe sweep", description=__doc__.splitlines()[0])
-    module.add_sweep_arguments(parser)
-    args = parser.parse_args(argv)
-    return module.cmd_sweep(args)
+    from app.cli import main as cli_main
+
+    return cli_main(["sweep", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

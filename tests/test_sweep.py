@@ -117,3 +117,48 @@ def test_two_seed_sweep_on_a_local_cluster(tmp_path: Path, capsys) -> None:
     md = (out / "sweep.md").read_text()
     assert "ellipsafe sweep two_link_hrc --seeds 2" in md and "| chance |" in md
     assert "→" in capsys.readouterr().out
+
+
+def test_a_sweep_runs_on_an_existing_scheduler(tmp_path: Path) -> None:
+    """``--scheduler ADDRESS`` sends the runs to a cluster that is already running (here an
+    in-process one) and names it in the command line of the table."""
+    from dask.distributed import LocalCluster
+
+    from app.cli import main
+
+    out = tmp_path / "sweep"
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0"
+    ) as cluster:
+        argv = ["sweep", "two_link_hrc", "--seeds", "1", "--noise-sigma", "0.005",
+                "--handling", "kf", "--steps", "10", "--out", str(out), "--no-progress",
+                "--scheduler", cluster.scheduler_address]  # fmt: skip
+        assert main(argv) == 0
+    runs = read_runs(out / "runs.csv")
+    assert len(runs) == 1 and not runs[0]["error"] and int(runs[0]["n_steps"]) == 10
+    assert f"--scheduler {cluster.scheduler_address}" in (out / "sweep.md").read_text()
+
+
+@pytest.mark.parametrize("address", ["notanaddress", "tcp://", "tcp://host-without-port"])
+def test_a_malformed_scheduler_address_is_one_line(address: str, capsys) -> None:
+    from app.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["sweep", "two_link_hrc", "--seeds", "1", "--noise-sigma", "0",
+              "--scheduler", address])  # fmt: skip
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--scheduler" in err and repr(address) in err
+
+
+def test_an_unreachable_scheduler_is_one_line(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    import app.sweep
+    from app.cli import main
+
+    monkeypatch.setattr(app.sweep, "SCHEDULER_TIMEOUT_S", 1.0)
+    argv = ["sweep", "two_link_hrc", "--seeds", "1", "--noise-sigma", "0", "--steps", "5",
+            "--no-progress", "--scheduler", "tcp://127.0.0.1:1"]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "--scheduler tcp://127.0.0.1:1: no Dask scheduler answered within 1 s" in err
