@@ -915,8 +915,9 @@ def render_markdown(report: BenchReport) -> str:
         "every QP after that while the plan rides the rows it could not finish on); "
         "*floor* = mean linearize + solver ms; *mean / floor* = whole mean replan over it. "
         "*rt* rows: the same run with the real-time deadline T_c·Δt per replan (what is left "
-        "of it bounds each OSQP solve; once it is spent no further verification pass or "
-        "evasive solve starts, the best verified plan or a fallback is taken); *deadline hits* "
+        "of it bounds each solve, OSQP leaving its Clarabel backup the time a backup takes; "
+        "once it is spent no further verification pass or evasive solve starts, the best "
+        "verified plan or a fallback is taken); *deadline hits* "
         "= replans that ran out of it. *max SI* = the largest ground-truth SI of the run.",
     ]
     g = report.gradients

@@ -385,7 +385,9 @@ def scheduler_address(text: str) -> str:
     try:
         scheme, location = parse_address(text)
         if scheme in ("tcp", "tls"):
-            parse_host_port(location)  # raises without a port
+            _, port = parse_host_port(location)  # raises without a port
+            if not 0 < int(port) < 65536:
+                raise ValueError(port)
     except (ValueError, TypeError):
         raise argparse.ArgumentTypeError(
             f"expected a Dask scheduler address such as tcp://host:8786, got {text!r}"
@@ -409,7 +411,7 @@ def run_specs(
     if scheduler:
         try:
             client = Client(scheduler, timeout=SCHEDULER_TIMEOUT_S)
-        except (OSError, TimeoutError) as exc:
+        except OSError as exc:  # refused, unknown host, timed out
             raise EllipsafeError(
                 f"--scheduler {scheduler}: no Dask scheduler answered within "
                 f"{SCHEDULER_TIMEOUT_S:g} s ({exc})"

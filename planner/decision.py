@@ -197,8 +197,9 @@ LOOKAHEAD_AGENTS = 3  # look-ahead rows per link and sample: the nearest agent e
 
 
 def _time_left(deadline: float | None) -> float | None:
-    """OSQP time limit (s) for a solve starting now: what is left before the deadline minus
-    the reserve, at least MIN_SOLVE_S; ``None`` without a deadline."""
+    """Time limit (s) of a solve starting now (OSQP and its Clarabel backup together, see
+    :meth:`planner.qp.CompiledOSQP.solve`): what is left before the deadline minus the reserve,
+    at least MIN_SOLVE_S; ``None`` without a deadline."""
     if deadline is None:
         return None
     return max(deadline - DEADLINE_RESERVE_S - time.perf_counter(), MIN_SOLVE_S)

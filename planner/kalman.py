@@ -3,14 +3,15 @@ feed its estimate to the decision-making block (the ``kf`` and ``kf_chance`` mod
 :mod:`planner.noise`).
 
 Covariances (:func:`kalman_for`)
-    R = σ² I (the sensor model above). Q: the piecewise-constant white-acceleration model, i.e.
-    B_ν = [T²/2, T]ᵀ per axis in (6.1a) with T = T_c Δt and ν ~ N(0, a²), so that per axis
-    Q = a² [[T⁴/4, T³/2], [T³/2, T²]]. The acceleration scale a is derived from the scenario's
-    agent motion (:func:`motion_scales`): the largest, over agent ellipsoids (master joints), of
-    the root-mean-square per-axis acceleration of the ground-truth motion over its duration (the
-    fastest limb sets it; the motion is a known, smooth keyframed or trapezoidal profile). The
-    velocity is initialised at 0 with the standard deviation of the largest per-axis speed of
-    the motion, the position at the first measurement with standard deviation σ.
+    R = σ² I (the sensor model of :mod:`planner.noise`). Q: the piecewise-constant
+    white-acceleration model, i.e. B_ν = [T²/2, T]ᵀ per axis in (6.1a) with T = T_c Δt and
+    ν ~ N(0, a²), so that per axis Q = a² [[T⁴/4, T³/2], [T³/2, T²]]. The acceleration scale a
+    is derived from the scenario's agent motion (:func:`motion_scales`): the largest, over agent
+    ellipsoids (master joints), of the root-mean-square per-axis acceleration of the
+    ground-truth motion over its duration (the fastest limb sets it; the motion is a known,
+    smooth keyframed or trapezoidal profile). The velocity is initialised at 0 with the standard
+    deviation of the largest per-axis speed of the motion, the position at the first
+    measurement with standard deviation σ.
 """
 
 from __future__ import annotations

@@ -189,16 +189,16 @@ class NoisySimulation(Simulation):
     """:class:`~planner.simulation.Simulation` with a noisy sensor and a noise-handling mode.
 
     The estimator is re-created by :meth:`reset` (the parent's reset builds the exact one). In
-    ``chance`` mode the candidate is forced to 2 (section 6.3.1) and the QP/QPS decision maker is
-    a :class:`~planner.chance.ChanceDecisionMaker`.
+    the chance modes (``chance``, ``kf_chance``) the candidate is forced to 2 (section 6.3.1)
+    and the QP/QPS decision maker is a :class:`~planner.chance.ChanceDecisionMaker`.
 
     Args:
         scenario: the loaded scenario.
-        options: run options (the candidate is overridden in ``chance`` mode).
-        mode: ``none``, ``kf`` or ``chance``.
+        options: run options (the candidate is overridden in the chance modes).
+        mode: one of :data:`MODES` (``none``, ``kf``, ``chance``, ``kf_chance``).
         sigma: measurement noise std σ (m; rad for a master robot); None: the scenario's.
         seed: noise seed.
-        alpha: α of (6.5) (``chance`` only).
+        alpha: α of (6.5) (the chance modes only).
     """
 
     def __init__(

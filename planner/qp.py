@@ -102,11 +102,13 @@ ACTIVE_DUAL = 1e-6  # a row is active when its dual exceeds this (relative to th
 BACKUP_SLACK = 0.1
 # Under a time limit (real-time replans) OSQP stops early enough to leave Clarabel the time of a
 # backup: on itri_rrc a stalled OSQP spent its 300 iterations in about 7.5 of the 10 ms budget,
-# and Clarabel then had no time left to finish the QP. The time kept is the last backup's
-# duration, before the first backup BACKUP_COST_ITERS times OSQP's last time per iteration (one
-# Clarabel solve costs about 130-210 ADMM iterations, see max_iter above).
+# and Clarabel then had no time left to finish the QP. The time kept is the last finished
+# backup's duration (one cut short by its time limit can only raise it), before the first backup
+# BACKUP_COST_ITERS times OSQP's last time per iteration (one Clarabel solve costs about 130-210
+# ADMM iterations, see max_iter above). Every time-limited OSQP solve gives up that reserve, so
+# more QPs go to Clarabel (itri_rrc QPS rt in the bench: 186 Clarabel solves against 107).
 BACKUP_COST_ITERS = 200
-MIN_OSQP_S = 1e-4  # OSQP's time limit never drops below this (nor above the solve's own)
+MIN_OSQP_S = 1e-4  # OSQP's time limit is at least this, unless the solve's own is smaller
 BACKUP_ROW_TOL = 1e-6
 BACKUP_ROUNDS = 3
 
@@ -474,7 +476,7 @@ class CompiledOSQP:
         self._coupled = np.flatnonzero(nnz_per_row[n_eq:] > 1) + n_eq  # inequality rows
         self._x_last: np.ndarray | None = None  # the last usable solution (any solver)
         self.backup_rounds = 0  # Clarabel solves of the backups so far (≥ backup_solves)
-        self._backup_s: float | None = None  # duration of the last backup (s)
+        self._backup_s: float | None = None  # what a backup costs (s), see BACKUP_COST_ITERS
         self._iteration_s = 0.0  # OSQP's last solve time per iteration (s)
 
     def _vector(self) -> np.ndarray:
@@ -532,7 +534,11 @@ class CompiledOSQP:
         if status in _NEEDS_BACKUP and (left is None or left > 0):
             t_backup = time.perf_counter()
             backup = self._clarabel(P, q, A, upper, left, x if x is not None else self._x_last)
-            self._backup_s = time.perf_counter() - t_backup
+            spent = time.perf_counter() - t_backup
+            if backup is not None and backup[0] != "user_limit":
+                self._backup_s = spent  # what a finished backup costs
+            else:  # cut short (or failed): it costs at least this much
+                self._backup_s = max(self._backup_s or 0.0, spent)
             if backup is not None:
                 status, x, y = backup
                 self.last_solver = "clarabel"
@@ -578,8 +584,8 @@ class CompiledOSQP:
         return _STATUS.get(res.info.status, "solver_error"), x
 
     def _backup_reserve(self) -> float:
-        """Time (s) OSQP leaves to a Clarabel backup under a time limit: the last backup's
-        duration, before the first one BACKUP_COST_ITERS of OSQP's iterations."""
+        """Time (s) OSQP leaves to a Clarabel backup under a time limit: what the last finished
+        backup took, before the first one BACKUP_COST_ITERS of OSQP's iterations."""
         if self._backup_s is not None:
             return self._backup_s
         return BACKUP_COST_ITERS * self._iteration_s

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+import time
 
 import cvxpy as cp
 import numpy as np
@@ -264,6 +265,43 @@ def test_under_a_time_limit_osqp_leaves_clarabel_the_time_of_a_backup() -> None:
     c.value = np.array([-1.5, 2.0])
     compiled.solve(time_limit=1.0)
     assert limits[-1] == pytest.approx(1.0 - backup, rel=1e-12)
+
+
+def test_a_stalled_osqp_under_a_time_limit_leaves_clarabel_time_to_finish(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """An OSQP that spends its whole time limit without converging (a stall) still leaves the
+    backup its reserve, and Clarabel finishes the QP; a finished backup sets the reserve to its
+    own duration, one cut short by its time limit never lowers it."""
+    from planner.qp import OSQP_SETTINGS, CompiledOSQP
+
+    x, c = cp.Variable(2), cp.Parameter(2)
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [x >= -10, x <= 10])
+    compiled = CompiledOSQP(problem, dict(OSQP_SETTINGS))
+    c.value = np.array([1.0, 2.0])
+    assert compiled.solve() == "optimal"
+
+    def stall(*args: object) -> tuple[str, None]:
+        time.sleep(float(args[-1]))  # type: ignore[arg-type]
+        return "user_limit", None
+
+    monkeypatch.setattr(compiled, "_osqp", stall)
+    compiled._backup_s = 0.2  # a backup costs 0.2 s
+    c.value = np.array([3.0, -1.0])
+    assert compiled.solve(time_limit=0.5) == "optimal"
+    assert compiled.last_solver == "clarabel"
+    np.testing.assert_allclose(x.value, [3.0, -1.0], atol=1e-6)
+    assert compiled._backup_s is not None and compiled._backup_s < 0.2  # its own duration
+    real = compiled._clarabel
+
+    def cut_short(*args: object) -> tuple[str, np.ndarray, np.ndarray] | None:
+        result = real(*args)  # type: ignore[arg-type]
+        return None if result is None else ("user_limit", result[1], result[2])
+
+    monkeypatch.setattr(compiled, "_clarabel", cut_short)
+    compiled._backup_s = 0.2
+    compiled.solve(time_limit=0.5)
+    assert compiled._backup_s == 0.2
 
 
 @pytest.mark.parametrize("seed", range(6))

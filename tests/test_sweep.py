@@ -139,7 +139,9 @@ def test_a_sweep_runs_on_an_existing_scheduler(tmp_path: Path) -> None:
     assert f"--scheduler {cluster.scheduler_address}" in (out / "sweep.md").read_text()
 
 
-@pytest.mark.parametrize("address", ["notanaddress", "tcp://", "tcp://host-without-port"])
+@pytest.mark.parametrize(
+    "address", ["notanaddress", "tcp://", "tcp://host-without-port", "tcp://h:0", "tcp://h:99999"]
+)
 def test_a_malformed_scheduler_address_is_one_line(address: str, capsys) -> None:
     from app.cli import main
 
