@@ -191,11 +191,14 @@ class NoisySimulation(Simulation):
     The estimator is re-created by :meth:`reset` (the parent's reset builds the exact one). In
     the chance modes (``chance``, ``kf_chance``) the candidate is forced to 2 (section 6.3.1)
     and the QP/QPS decision maker is a :class:`~planner.chance.ChanceDecisionMaker`.
+    :meth:`set_noise` changes the mode and σ during a run (the browser demo).
 
     Args:
         scenario: the loaded scenario.
         options: run options (the candidate is overridden in the chance modes).
-        mode: one of :data:`MODES` (``none``, ``kf``, ``chance``, ``kf_chance``).
+        mode: one of :data:`MODES` (``none``, ``kf``, ``chance``, ``kf_chance``), or ``None``
+            for exact sensing (no sensor noise, the predictor of ``options.estimator``: the
+            plain :class:`~planner.simulation.Simulation`).
         sigma: measurement noise std σ (m; rad for a master robot); None: the scenario's.
         seed: noise seed.
         alpha: α of (6.5) (the chance modes only).
@@ -206,27 +209,53 @@ class NoisySimulation(Simulation):
         scenario: Scenario,
         options: RunOptions | None = None,
         *,
-        mode: str = "none",
+        mode: str | None = "none",
         sigma: float | None = None,
         seed: int = 0,
         alpha: float = DEFAULT_ALPHA,
     ) -> None:
-        if mode not in MODES:
+        self.seed = int(seed)
+        self.mode, self.sigma, self.alpha = self._checked(
+            mode, scenario.noise_sigma if sigma is None else sigma, alpha
+        )
+        super().__init__(scenario, self._force(options or RunOptions()), sensor=self._sensor())
+        self._wrap_decision()
+
+    @staticmethod
+    def _checked(mode: str | None, sigma: float, alpha: float) -> tuple[str | None, float, float]:
+        if mode is not None and mode not in MODES:
             raise ValueError(f"noise mode must be one of {', '.join(MODES)}, got {mode!r}")
         if not 0.0 < alpha < 1.0:
             raise ValueError(f"alpha must be within (0, 1), got {alpha!r}")
-        self.mode = mode
-        self.sigma = float(scenario.noise_sigma if sigma is None else sigma)
-        self.seed = int(seed)
-        self.alpha = float(alpha)
-        sensor = GaussianSensor(self.sigma, self.seed) if self.sigma > 0 else None
-        super().__init__(scenario, self._force(options or RunOptions()), sensor=sensor)
-        self._wrap_decision()
+        sigma = float(sigma)
+        if not (np.isfinite(sigma) and sigma >= 0):
+            raise ValueError(f"noise sigma must be finite and non-negative, got {sigma!r}")
+        return mode, sigma, float(alpha)
+
+    def _sensor(self) -> GaussianSensor | None:
+        return GaussianSensor(self.sigma, self.seed) if self.mode and self.sigma > 0 else None
 
     @property
-    def noise(self) -> dict[str, Any]:
-        """The ``noise`` object of log.json."""
+    def noise(self) -> dict[str, Any] | None:
+        """The ``noise`` object of log.json (None with exact sensing)."""
+        if self.mode is None:
+            return None
         return {"mode": self.mode, "sigma": self.sigma, "seed": self.seed, "alpha": self.alpha}
+
+    def set_noise(self, mode: str | None, sigma: float, alpha: float | None = None) -> None:
+        """Change the noise handling and σ during a run (the browser demo); ``mode=None``:
+        exact sensing. The robot's state and log stay; the sensor and the estimator are new
+        from the next measurement on (a Kalman filter initialises there); the chance modes
+        force candidate 2 and bring their decision maker, the others the plain one."""
+        self.mode, self.sigma, self.alpha = self._checked(
+            mode, sigma, self.alpha if alpha is None else alpha
+        )
+        self.sensor = self._sensor()
+        self.estimator = self._mode_estimator()
+        forced = self._force(self.options)
+        if forced != self.options:
+            super().set_options(forced)
+        self._wrap_decision()
 
     def _force(self, options: RunOptions) -> RunOptions:
         if self.mode in CHANCE_MODES and options.candidate != 2:
@@ -234,13 +263,21 @@ class NoisySimulation(Simulation):
         return options
 
     def _wrap_decision(self) -> None:
-        if self.mode in CHANCE_MODES and type(self.decision) is DecisionMaker:
-            d = self.decision
+        """The QP/QPS decision maker of the mode (an NLP one is left alone)."""
+        d, chance = self.decision, self.mode in CHANCE_MODES
+        if chance and type(d) is DecisionMaker:
             self.decision = ChanceDecisionMaker(d.robot, d.config, d.goal, d.n_agents)
+        elif not chance and type(d) is ChanceDecisionMaker:
+            self.decision = DecisionMaker(d.robot, d.config, d.goal, d.n_agents)
+
+    def _mode_estimator(self) -> Any:
+        if self.mode is None:
+            return self.exact_estimator()
+        return make_estimator(self.scenario, self.mode, self.sigma, self.alpha)
 
     def reset(self) -> None:
         super().reset()
-        self.estimator = make_estimator(self.scenario, self.mode, self.sigma, self.alpha)
+        self.estimator = self._mode_estimator()
 
     def set_options(self, options: RunOptions) -> None:
         super().set_options(self._force(options))

@@ -144,6 +144,12 @@ class Simulation:
         self.log = RunLog()
         self.prediction: AgentPrediction | None = None
         self.measured: np.ndarray | None = None
+        self.estimator: Any = self.exact_estimator()
+        self.decision.reset()
+
+    def exact_estimator(self) -> Any:
+        """The estimation block for exact sensing: the predictor ``options.estimator`` of the
+        agent centres (4.1)–(4.3) or of the master's joints (4.4)–(4.5)."""
         agents = self.scenario.agents
         if agents.kind == "robot":
 
@@ -151,14 +157,10 @@ class Simulation:
                 centers, matrices = agents.ellipsoids_from_joints(q_m)
                 return centers, matrices, agents.ellipsoid_velocities(q_m, qd_m)
 
-            self.estimator: Any = JointSpaceEstimator(
+            return JointSpaceEstimator(
                 self.scenario.dt, self.scenario.Tc, through_fk, mode=self.options.estimator
             )
-        else:
-            self.estimator = TaskSpaceEstimator(
-                self.scenario.dt, self.scenario.Tc, self.options.estimator
-            )
-        self.decision.reset()
+        return TaskSpaceEstimator(self.scenario.dt, self.scenario.Tc, self.options.estimator)
 
     def set_options(self, options: RunOptions) -> None:
         """Switch formulation / candidate / S_a / k_msi; takes effect at the next replan."""

@@ -138,3 +138,44 @@ def test_bad_arguments_raise(two_link_hrc) -> None:
         make_noisy_simulation(two_link_hrc, mode="chance", alpha=0.0)
     with pytest.raises(ValueError):
         make_noisy_simulation(two_link_hrc, mode="bogus")
+
+
+def test_noise_can_be_switched_during_a_run(two_link_hrc) -> None:
+    """set_noise (the browser's Sensor controls): exact sensing runs like the plain simulation;
+    kf / chance / back to exact change sensor, estimator and decision maker from the next
+    replan on while the robot's state stays; bad values are refused and change nothing."""
+    from planner.decision import DecisionMaker
+    from planner.simulation import Simulation
+
+    sim = NoisySimulation(two_link_hrc, RunOptions(), mode=None)
+    plain = Simulation(two_link_hrc, RunOptions())
+    sim.run(24)
+    plain.run(24)
+    np.testing.assert_array_equal(sim.z, plain.z)
+    assert sim.sensor is None and sim.noise is None and type(sim.decision) is DecisionMaker
+    assert isinstance(sim.estimator, TaskSpaceEstimator) and sim.estimator.mode == "ca"
+
+    z = sim.z.copy()
+    sim.set_noise("kf", 0.01)
+    np.testing.assert_array_equal(sim.z, z)
+    assert isinstance(sim.estimator, TaskSpaceKalmanEstimator) and sim.sensor.sigma == 0.01
+    sim.run(6)
+    measured = [s for s in sim.log.steps[-6:] if s.measured_centers is not None]
+    error = np.concatenate([s.measured_centers - s.centers for s in measured])
+    assert measured and 0 < np.abs(error).max() < 0.06  # noise of σ = 1 cm, 6σ at most
+
+    sim.set_noise("chance", 0.005)
+    assert sim.config.safety.candidate == 2 and type(sim.decision) is ChanceDecisionMaker
+    sim.run(3)
+    assert sim.prediction is not None and sim.prediction.momentum_margin is not None
+
+    for bad in (("bogus", 0.01), ("kf", -1.0), ("kf", float("nan"))):
+        with pytest.raises(ValueError):
+            sim.set_noise(*bad)
+        assert sim.mode == "chance" and sim.sigma == 0.005  # unchanged
+
+    sim.set_noise(None, 0.0)
+    assert sim.sensor is None and type(sim.decision) is DecisionMaker
+    assert isinstance(sim.estimator, TaskSpaceEstimator)
+    sim.run(3)
+    assert sim.prediction is not None and sim.prediction.momentum_margin is None
