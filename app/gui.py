@@ -6,9 +6,9 @@ range are refused with a message, and the field goes back to the value in effect
 pauses.
 
 Folders of the control panel (docked right): *Simulation* (scenario, run controls, speed, resume
-script), *Planner* (SI candidate, formulation, S_a, k_msi), *View* and *Status*; the *Live plots*
-have a panel of their own, docked left. Sensor-noise controls will get their
-own folder between *Planner* and *View* (see :meth:`ControlPanel._build_planner`).
+script), *Planner* (SI candidate, formulation, S_a, k_msi), *Sensor* (noise handling, σ, α of the
+chance constraints; Chapter 6), *View* and *Status*; the *Live plots* have a panel of their own,
+docked left.
 """
 
 from __future__ import annotations
@@ -25,6 +25,17 @@ FORMULATIONS = {"QPS": "qps", "QP": "qp"}  # NLP does not keep up in real time: 
 S_A_RANGE = (0.1, 10.0)
 K_MSI_RANGE = (0.1, 500.0)  # SafetyParams needs k_msi > 0
 SPEED_RANGE = (0.1, 2.0)
+#: Noise handling in the browser: exact sensing, or a mode of planner.noise.MODES.
+NOISE_MODES = {
+    "off (exact sensing)": None,
+    "none: raw estimate (4.1)": "none",
+    "kf: Kalman filter (6.1)": "kf",
+    "chance constraints (6.5)": "chance",
+    "kf + chance constraints": "kf_chance",
+}
+SIGMA_RANGE = (0.0, 0.05)  # m for human agents, rad for a master robot's joints
+DEFAULT_SIGMA = 0.005  # the slider's start when the scenario has no [noise] sigma
+ALPHA_RANGE = (0.001, 0.5)
 PLOT_PANEL_WIDTH = 400  # px
 CONTROL_PANEL_WIDTH = 340  # px
 REVERT_DELAY_S = 1.0  # a refused number goes back to the value in effect after this pause
@@ -44,6 +55,9 @@ class Actions(Protocol):
     def set_formulation(self, formulation: str) -> None: ...
     def set_S_a(self, value: float) -> None: ...
     def set_k_msi(self, value: float) -> None: ...
+    def set_noise_mode(self, mode: str | None) -> None: ...
+    def set_noise_sigma(self, value: float) -> None: ...
+    def set_alpha(self, value: float) -> None: ...
     def set_show_ellipsoids(self, visible: bool) -> None: ...
     def set_show_contours(self, visible: bool) -> None: ...
     def report(self, message: str, *, error: bool = False) -> None: ...
@@ -58,6 +72,10 @@ class PanelValues:
     formulation: str
     S_a: float
     k_msi: float
+    noise_mode: str | None = None
+    sigma: float = DEFAULT_SIGMA
+    alpha: float = 0.05
+    sigma_unit: str = "m"  # "rad" when the agent is a master robot (noise on its joints)
 
 
 def candidate_label(candidate: int) -> str:
@@ -66,6 +84,10 @@ def candidate_label(candidate: int) -> str:
 
 def formulation_label(formulation: str) -> str:
     return next(k for k, v in FORMULATIONS.items() if v == formulation)
+
+
+def noise_label(mode: str | None) -> str:
+    return next(k for k, v in NOISE_MODES.items() if v == mode)
 
 
 class ControlPanel:
@@ -85,9 +107,10 @@ class ControlPanel:
         self.actions = actions
         self._syncing = False
         self.revert_delay_s = REVERT_DELAY_S
-        self._accepted = {"S_a": values.S_a, "k_msi": values.k_msi}
+        self._accepted = self._accepted_of(values)
         self._build_simulation(scenarios, values)
         self._build_planner(values)
+        self._build_sensor(values)
         self._build_view()
         with gui.add_folder("Status"):
             self.status = gui.add_markdown("starting…")
@@ -208,7 +231,57 @@ class ControlPanel:
         self.k_msi.on_update(
             self._guard(self._number("k_msi", K_MSI_RANGE, self.actions.set_k_msi))
         )
-        # (sensor noise controls: a "Sensor" folder goes here, after the planner's)
+
+    def _build_sensor(self, values: PanelValues) -> None:
+        gui = self.gui
+        with gui.add_folder("Sensor"):
+            self.noise = gui.add_dropdown(
+                "Noise",
+                tuple(NOISE_MODES),
+                initial_value=noise_label(values.noise_mode),
+                hint="measurement noise of the agents (a master robot: of its joints) every "
+                "T_c steps, and how the planner handles it (Chapter 6); the chance modes use "
+                "candidate 2",
+            )
+            self.sigma = gui.add_slider(
+                f"σ ({values.sigma_unit})",
+                min=SIGMA_RANGE[0],
+                max=SIGMA_RANGE[1],
+                step=0.001,
+                initial_value=values.sigma,
+                hint="standard deviation of the sensor noise per coordinate (6.1b)",
+            )
+            self.alpha = gui.add_number(
+                "α",
+                values.alpha,
+                min=ALPHA_RANGE[0],
+                max=ALPHA_RANGE[1],
+                step=0.01,
+                hint=f"risk of the chance constraints (6.5), {ALPHA_RANGE[0]:g} … "
+                f"{ALPHA_RANGE[1]:g}",
+            )
+
+        @self._guard
+        def on_noise(_: Any) -> None:
+            self.actions.set_noise_mode(NOISE_MODES[str(self.noise.value)])
+
+        self.noise.on_update(on_noise)
+        self.sigma.on_update(
+            self._guard(self._number("sigma", SIGMA_RANGE, self.actions.set_noise_sigma))
+        )
+        self.alpha.on_update(
+            self._guard(self._number("alpha", ALPHA_RANGE, self.actions.set_alpha))
+        )
+
+    @staticmethod
+    def _accepted_of(values: PanelValues) -> dict[str, float]:
+        """The numbers in effect, shown again when a typed value is refused."""
+        return {
+            "S_a": values.S_a,
+            "k_msi": values.k_msi,
+            "sigma": values.sigma,
+            "alpha": values.alpha,
+        }
 
     def _number(
         self, key: str, bounds: tuple[float, float], apply: Callable[[float], None]
@@ -289,4 +362,8 @@ class ControlPanel:
         self.set_value(self.formulation, formulation_label(values.formulation))
         self.set_value(self.S_a, values.S_a)
         self.set_value(self.k_msi, values.k_msi)
-        self._accepted = {"S_a": values.S_a, "k_msi": values.k_msi}
+        self.set_value(self.noise, noise_label(values.noise_mode))
+        self.sigma.label = f"σ ({values.sigma_unit})"
+        self.set_value(self.sigma, values.sigma)
+        self.set_value(self.alpha, values.alpha)
+        self._accepted = self._accepted_of(values)

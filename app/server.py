@@ -32,10 +32,11 @@ from typing import Any
 import numpy as np
 import viser
 
-from app.gui import SPEED_RANGE, ControlPanel, PanelValues
+from app.gui import DEFAULT_SIGMA, SPEED_RANGE, ControlPanel, PanelValues, noise_label
 from app.live_plots import LivePlots
 from app.scene import TRACE_POINTS, Frame, SceneView, task_pose
 from planner.interaction import InteractiveAgents
+from planner.noise import NoisySimulation
 from planner.safety import evaluate
 from planner.scenario import Scenario, list_scenarios, load_scenario
 from planner.simulation import RunOptions, Simulation
@@ -53,15 +54,21 @@ class _Loaded:
 
     scenario: Scenario
     agents: InteractiveAgents
-    sim: Simulation
+    sim: NoisySimulation
 
 
 def load(name: str, options: RunOptions | None = None) -> _Loaded:
-    """Load a scenario and wrap its agents so they can be dragged."""
+    """Load a scenario and wrap its agents so they can be dragged; sensing starts exact (the
+    Sensor controls switch noise on, :meth:`NoisySimulation.set_noise`)."""
     base = load_scenario(name)
     agents = InteractiveAgents(base.agents, base.dt)
     scenario = dataclasses.replace(base, agents=agents)
-    sim = Simulation(scenario, options or RunOptions(stop_at_goal=False))
+    sim = NoisySimulation(
+        scenario,
+        options or RunOptions(stop_at_goal=False),
+        mode=None,
+        sigma=base.noise_sigma or DEFAULT_SIGMA,
+    )
     return _Loaded(scenario, agents, sim)
 
 
@@ -124,7 +131,7 @@ class DemoApp:
     # -- properties ---------------------------------------------------------------------------
 
     @property
-    def sim(self) -> Simulation:
+    def sim(self) -> NoisySimulation:
         return self.loaded.sim
 
     @property
@@ -147,6 +154,10 @@ class DemoApp:
             formulation=cfg.formulation,
             S_a=float(cfg.safety.S_a),
             k_msi=float(cfg.safety.k_msi),
+            noise_mode=self.sim.mode,
+            sigma=self.sim.sigma,
+            alpha=self.sim.alpha,
+            sigma_unit="rad" if self.agents.kind == "robot" else "m",
         )
 
     def _reset_counters(self) -> None:
@@ -332,8 +343,35 @@ class DemoApp:
             options = dataclasses.replace(self.sim.options, **changes)
             self.sim.set_options(options)
             self.plots.set_S_a(self.sim.config.safety.S_a)
+            values = self._panel_values()
+        self.panel.show(values)  # what is in effect (the chance modes keep candidate 2)
         what = ", ".join(f"{k} = {v}" for k, v in changes.items())
-        self.report(f"{what}: takes effect at the next replan")
+        forced = "candidate" in changes and changes["candidate"] != values.candidate
+        note = f" (the chance constraints keep candidate {values.candidate})" if forced else ""
+        self.report(f"{what}: takes effect at the next replan{note}")
+
+    def _set_noise(self, **changes: Any) -> None:
+        """Sensor noise (Chapter 6): mode, sigma or alpha; the robot keeps its state."""
+        with self.state_lock:
+            sim = self.sim
+            settings = {"mode": sim.mode, "sigma": sim.sigma, "alpha": sim.alpha, **changes}
+            sim.set_noise(settings["mode"], settings["sigma"], settings["alpha"])
+            values = self._panel_values()
+        self.panel.show(values)
+        self.report(
+            f"sensor: {noise_label(values.noise_mode)}, σ = {values.sigma:g} {values.sigma_unit}"
+            + (f", α = {values.alpha:g}" if values.noise_mode in ("chance", "kf_chance") else "")
+            + ": takes effect at the next replan"
+        )
+
+    def set_noise_mode(self, mode: str | None) -> None:
+        self._set_noise(mode=mode)
+
+    def set_noise_sigma(self, value: float) -> None:
+        self._set_noise(sigma=float(value))
+
+    def set_alpha(self, value: float) -> None:
+        self._set_noise(alpha=float(value))
 
     def set_candidate(self, candidate: int) -> None:
         if candidate not in (1, 2):
@@ -515,6 +553,8 @@ class DemoApp:
                 "S_a": sim.config.safety.S_a,
                 "candidate": sim.config.safety.candidate,
                 "formulation": sim.config.formulation,
+                "noise": sim.noise,
+                "sigma_unit": "rad" if self.agents.kind == "robot" else "m",
                 "n_safety_constraints": None if plan is None else plan.n_safety_constraints,
                 "solver_status": None if plan is None else plan.status,
                 "fallback": None if plan is None else plan.fallback,
@@ -546,6 +586,16 @@ def _fmt(x: float | None, spec: str = ".3f") -> str:
     return "–" if x is None or not np.isfinite(x) else format(x, spec)
 
 
+def _sensor_text(s: dict[str, Any]) -> str:
+    noise = s.get("noise")
+    if not noise:
+        return "exact"
+    text = f"{noise['mode']}, σ = {noise['sigma']:g} {s.get('sigma_unit', 'm')}"
+    if noise["mode"] in ("chance", "kf_chance"):
+        text += f", α = {noise['alpha']:g}"
+    return text
+
+
 def status_markdown(s: dict[str, Any]) -> str:
     """The status panel as markdown."""
     state = "playing" if s["playing"] else "paused"
@@ -559,6 +609,7 @@ def status_markdown(s: dict[str, Any]) -> str:
         + (" (at the goal, at rest)" if s["at_goal"] else "")
         + " |",
         f"| SI now | {_fmt(s['si'])} (S_a = {s['S_a']:g}) |",
+        f"| sensor | {_sensor_text(s)} |",
         f"| safety constraints in the QP | {s['n_safety_constraints'] or 0} |",
         f"| solver status | {s['solver_status'] or '–'} |",
         f"| fallbacks | {s['fallbacks']} |",

@@ -98,6 +98,17 @@ def test_demo_in_a_real_browser() -> None:
                 )
                 assert app.sim.options.candidate == 2
 
+                # the Sensor folder's dropdown switches the noise handling on the server
+                assert app.sim.mode is None
+                page.get_by_label("Noise").click()
+                page.get_by_role("option", name="kf: Kalman filter (6.1)").click()
+                _wait(lambda: app.sim.mode == "kf", 10, "the server's noise handling to become kf")
+                assert app.sim.sensor is not None and app.sim.sensor.sigma == 0.005
+                page.get_by_label("Noise").click()  # and back: the picture shows exact sensing
+                page.get_by_role("option", name="off (exact sensing)").click()
+                _wait(lambda: app.sim.mode is None, 10, "the server's sensing to become exact")
+                assert app.sim.sensor is None
+
                 # a second browser connecting mid-run sees the shared state
                 late = browser.new_page(viewport={"width": 1400, "height": 900})
                 late.goto(app.url)

@@ -10,7 +10,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from app.gui import CANDIDATES, FORMULATIONS
+from app.gui import CANDIDATES, DEFAULT_SIGMA, FORMULATIONS, candidate_label, noise_label
 from app.scene import lift
 from app.server import DemoApp, status_markdown
 from planner.safety import evaluate
@@ -31,6 +31,9 @@ def fresh(app: DemoApp) -> DemoApp:
     app.pause()
     if app.scenario.name != "two_link_hrc":
         app.panel.scenario.value = "two_link_hrc"
+    app.panel.noise.value = noise_label(None)  # exact sensing (before the candidate: chance
+    app.panel.sigma.value = DEFAULT_SIGMA  # modes keep candidate 2)
+    app.panel.alpha.value = 0.05
     app.panel.candidate.value = "1 (3.14)"
     app.panel.formulation.value = "QPS"
     app.panel.S_a.value = 1.0
@@ -325,3 +328,59 @@ def test_status_explains_each_fallback(fresh: DemoApp, fallback: str | None, wor
     text = status_markdown(status)
     explained = [w for w in ("Braking", "Evading", "previous one") if w in text]
     assert explained == ([words] if words else [])
+
+
+def test_sensor_controls_switch_noise_on_and_off(fresh: DemoApp) -> None:
+    """The Sensor folder (Chapter 6): mode and σ take effect at the next replan and the robot
+    keeps its state; the measurements are then noisy; the chance modes keep candidate 2 (the
+    panel shows it); bad σ and α are refused with a message; "off" gives exact sensing back."""
+    app = fresh
+    app.advance(6)
+    z = app.sim.z.copy()
+    assert app.sim.sensor is None and "| sensor | exact |" in status_markdown(app.status())
+    app.panel.sigma.value = 0.01
+    app.panel.noise.value = noise_label("kf")
+    assert app.sim.mode == "kf" and app.sim.sensor is not None and app.sim.sensor.sigma == 0.01
+    np.testing.assert_array_equal(app.sim.z, z)
+    assert "takes effect at the next replan" in app.messages[-1]
+    app.advance(4 * app.scenario.Tc)
+    measured = [s for s in app.sim.log.steps[-9:] if s.measured_centers is not None]
+    error = np.concatenate([s.measured_centers - s.centers for s in measured])
+    assert measured and 0 < np.abs(error).max() < 0.06  # σ = 1 cm
+    assert "| sensor | kf, σ = 0.01 m |" in status_markdown(app.status())
+
+    app.panel.noise.value = noise_label("chance")
+    assert app.sim.config.safety.candidate == 2
+    assert app.panel.candidate.value == candidate_label(2)
+    app.panel.candidate.value = candidate_label(1)  # the chance constraints need candidate 2
+    assert app.sim.config.safety.candidate == 2
+    assert app.panel.candidate.value == candidate_label(2) and "candidate 2" in app.messages[-1]
+    app.advance(app.scenario.Tc)
+    assert app.sim.prediction is not None and app.sim.prediction.momentum_margin is not None
+
+    app.panel.sigma.value = -0.01
+    assert app.sim.sigma == 0.01 and "refused" in app.messages[-1]
+    app.panel.alpha.value = 0.9
+    assert app.sim.alpha == 0.05 and "refused" in app.messages[-1]
+    app.panel.alpha.value = 0.1
+    assert app.sim.alpha == 0.1 and "α = 0.1" in status_markdown(app.status())
+
+    app.panel.noise.value = noise_label(None)
+    assert app.sim.sensor is None and app.sim.noise is None
+    app.advance(2 * app.scenario.Tc)
+    last = [s for s in app.sim.log.steps[-6:] if s.measured_centers is not None][-1]
+    np.testing.assert_array_equal(last.measured_centers, last.centers)
+
+
+def test_sensor_units_follow_the_scenario(fresh: DemoApp) -> None:
+    """A master robot's noise is on its joints: σ in rad; a switch brings exact sensing back."""
+    app = fresh
+    app.panel.noise.value = noise_label("kf")
+    app.panel.scenario.value = "two_link_rrc"
+    assert app.panel.sigma.label == "σ (rad)" and app.sim.mode is None
+    assert app.panel.noise.value == noise_label(None)
+    app.panel.noise.value = noise_label("kf")
+    app.advance(2 * app.scenario.Tc)
+    assert "rad" in status_markdown(app.status())
+    app.panel.scenario.value = "two_link_hrc"
+    assert app.panel.sigma.label == "σ (m)"
