@@ -33,6 +33,7 @@ R4_COLOR = (210, 40, 40)  # r_e² = 4 (red)
 MASTER_COLOR = (0.55, 0.35, 0.85)  # the master robot: purple
 PLAN_COLOR = (230, 120, 0)
 TRACE_COLOR = (90, 90, 90)
+MEASURED_COLOR = (20, 90, 230)  # the sensor's noisy agent centres (noise on)
 TRACE_POINTS = 300  # about 3 s of control steps
 GROUPS = ("/ellipsoids", "/agents", "/handles", "/markers")  # parent frames of the node sets
 
@@ -55,6 +56,8 @@ class Frame:
         trace: recent end-effector positions, (K, m).
         master_q: joints of the master robot, or None.
         anchors: handle pose (position (m,), rotation (m, m)) of every group not being dragged.
+        measured: the last noisy measurement of the agent centres, (N_o, m), or None (exact
+            sensing, or a master robot, whose joints are measured).
     """
 
     q: np.ndarray
@@ -67,6 +70,7 @@ class Frame:
     trace: np.ndarray
     master_q: np.ndarray | None = None
     anchors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    measured: np.ndarray | None = None
 
 
 def lift(x: np.ndarray) -> np.ndarray:
@@ -369,6 +373,17 @@ class SceneView:
             )
         )
         self._n_plan = n_plan
+        n_o = max(int(self.agents.n_agents), 1)
+        self.measured = self._add(
+            scene.add_point_cloud(
+                "/measured",
+                np.zeros((n_o, 3)),
+                MEASURED_COLOR,
+                point_size=0.012,
+                point_shape="circle",
+                visible=False,
+            )
+        )
 
     # -- camera -------------------------------------------------------------------------------
 
@@ -428,6 +443,11 @@ class SceneView:
         if frame.plan_ee is not None:
             self.plan.points = polyline(lift(frame.plan_ee), self._n_plan)
         self.trace.points = polyline(lift(frame.trace), TRACE_POINTS)
+        if frame.measured is None or not len(frame.measured):
+            self.measured.visible = False
+        else:
+            self.measured.points = lift(frame.measured).astype(np.float32)
+            self.measured.visible = True
 
     def remove(self) -> None:
         """Remove every node of this scenario (each root once; children go with it)."""

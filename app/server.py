@@ -493,6 +493,8 @@ class DemoApp:
             k: (p.position, p.rotation) for k, p in agents.anchors().items() if k not in dragging
         }
         trace = np.array(self.trace) if self.trace else np.zeros((0, sim.robot.task_dim))
+        noisy = sim.sensor is not None and agents.kind != "robot" and sim.measured is not None
+        measured = np.array(sim.measured) if noisy else None  # a master's joints: not drawn
         frame = Frame(
             q=np.array(q),
             link_centers=np.zeros(0),
@@ -504,6 +506,7 @@ class DemoApp:
             trace=trace,
             master_q=master_q,
             anchors=anchors,
+            measured=measured,
         )
         return frame, (q, qd, snap), sim
 

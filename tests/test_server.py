@@ -348,6 +348,9 @@ def test_sensor_controls_switch_noise_on_and_off(fresh: DemoApp) -> None:
     error = np.concatenate([s.measured_centers - s.centers for s in measured])
     assert measured and 0 < np.abs(error).max() < 0.06  # σ = 1 cm
     assert "| sensor | kf, σ = 0.01 m |" in status_markdown(app.status())
+    app.draw()  # the scene shows the last measurement
+    assert app.scene.measured.visible
+    np.testing.assert_allclose(app.scene.measured.points[:, :2], app.sim.measured, atol=2e-3)
 
     app.panel.noise.value = noise_label("chance")
     assert app.sim.config.safety.candidate == 2
@@ -370,6 +373,8 @@ def test_sensor_controls_switch_noise_on_and_off(fresh: DemoApp) -> None:
     app.advance(2 * app.scenario.Tc)
     last = [s for s in app.sim.log.steps[-6:] if s.measured_centers is not None][-1]
     np.testing.assert_array_equal(last.measured_centers, last.centers)
+    app.draw()
+    assert not app.scene.measured.visible
 
 
 def test_sensor_units_follow_the_scenario(fresh: DemoApp) -> None:
