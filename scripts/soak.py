@@ -5,9 +5,9 @@ loops, on 127.0.0.1 and a free port) with a websocket client connected that read
 server broadcasts (like a browser tab). A driver thread acts like the visitor, through the same
 entry points as viser's callbacks: it drags agent groups (and the master robot's target) along
 smooth paths at ~30 updates per second -- sometimes right into the robot --, toggles the SI
-candidate, the formulation, S_a, k_msi, the speed and the view, resumes scripts, resets, and
-switches scenarios in a fixed cycle (``two_link_hrc`` → ``itri_hrc`` → ``two_link_rrc`` →
-``itri_rrc``), one segment per scenario.
+candidate, the formulation, S_a, k_msi, the sensor noise, the speed and the view, resumes
+scripts, resets, and switches scenarios in a fixed cycle (``two_link_hrc`` → ``itri_hrc`` →
+``two_link_rrc`` → ``itri_rrc``), one segment per scenario.
 
 Printed figures: per segment the control steps, the replans against ⌈steps/T_c⌉ (the cadence),
 the real-time factor, replan overruns and fallbacks; overall the errors (any ``**Error:**``
@@ -250,7 +250,7 @@ class _Driver:
 
     def toggle(self) -> None:
         panel, rng = self.app.panel, self.rng
-        k = int(rng.integers(8))
+        k = int(rng.integers(9))
         if k == 0:
             panel.candidate.value = str(rng.choice(["1 (3.14)", "2 (3.16)"]))
             self.count("candidate")
@@ -273,6 +273,12 @@ class _Driver:
         elif k == 6:
             panel.speed.value = float(rng.choice([1.0, 1.0, 1.5]))
             self.count("speed")
+        elif k == 7:
+            from app.gui import NOISE_MODES
+
+            panel.noise.value = str(rng.choice(list(NOISE_MODES)))
+            panel.sigma.value = float(rng.choice([0.002, 0.005, 0.01]))
+            self.count("sensor")
         else:
             panel.run.value = "Pause"
             time.sleep(0.2)

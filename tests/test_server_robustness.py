@@ -28,6 +28,7 @@ import pytest
 import viser
 from websockets.sync.client import ClientConnection, connect
 
+from app.gui import NOISE_MODES
 from app.scene import lift
 from app.server import DemoApp, status_markdown
 from planner.scenario import list_scenarios
@@ -49,6 +50,9 @@ def fresh(app: DemoApp) -> DemoApp:
     app.pause()
     if app.scenario.name != "two_link_hrc":
         app.panel.scenario.value = "two_link_hrc"
+    app.panel.noise.value = "off (exact sensing)"
+    app.panel.sigma.value = 0.005
+    app.panel.alpha.value = 0.05
     app.panel.candidate.value = "1 (3.14)"
     app.panel.formulation.value = "QPS"
     app.panel.S_a.value = 1.0
@@ -74,7 +78,7 @@ def assert_sane(app: DemoApp) -> None:
 def options(app: DemoApp) -> tuple:
     cfg = app.sim.config
     return (app.scenario.name, cfg.safety.candidate, cfg.formulation, cfg.safety.S_a,
-            cfg.safety.k_msi, app.speed)  # fmt: skip
+            cfg.safety.k_msi, app.speed, app.sim.mode, app.sim.sigma, app.sim.alpha)  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------
@@ -84,6 +88,8 @@ def options(app: DemoApp) -> tuple:
 BAD_NUMBERS = [
     *(("S_a", v) for v in (-math.inf, -1.0, 0.0, 0.05, 10.5, 1e308, math.inf)),  # 0.1 … 10
     *(("k_msi", v) for v in (-math.inf, -1.0, 0.0, 0.05, 501.0, 1e308, math.inf)),  # 0.1 … 500
+    *(("sigma", v) for v in (-math.inf, -1e-3, 0.051, 1e308, math.inf)),  # 0 … 0.05
+    *(("alpha", v) for v in (-1.0, 0.0, 0.0005, 0.51, 1.0, math.inf)),  # 0.001 … 0.5
 ]
 
 
@@ -115,7 +121,7 @@ def test_a_nan_number_is_shown_back(fresh: DemoApp) -> None:
 def test_a_nan_number_is_refused(fresh: DemoApp) -> None:
     app = fresh
     before = options(app)
-    for key in ("S_a", "k_msi"):
+    for key in ("S_a", "k_msi", "sigma", "alpha"):
         getattr(app.panel, key).value = math.nan
         assert options(app) == before and "refused" in app.messages[-1]
     app.advance(app.scenario.Tc)
@@ -136,6 +142,8 @@ def test_speed_outside_its_range_is_refused(fresh: DemoApp, value: float) -> Non
         ("candidate", "3 (3.99)"),
         ("candidate", ""),
         ("formulation", "NLP"),  # offline only
+        ("noise", "kalman"),
+        ("noise", ""),
         ("formulation", "qps; rm -rf /"),
         ("run", "Explode"),
         ("scenario", "no_such_scenario"),
@@ -328,6 +336,9 @@ def test_a_storm_of_toggles_switches_and_drags(app: DemoApp) -> None:
         lambda: setattr(panel.S_a, "value", float(rng.choice([0.5, 1.0, 2.0, -1.0, 99.0]))),
         lambda: setattr(panel.k_msi, "value", float(rng.choice([5.0, 25.0, 0.0, 1e6]))),
         lambda: setattr(panel.speed, "value", float(rng.choice([0.5, 1.0, 7.0]))),
+        lambda: setattr(panel.noise, "value", str(rng.choice([*NOISE_MODES, "bogus"]))),
+        lambda: setattr(panel.sigma, "value", float(rng.choice([0.0, 0.005, 0.02, -1.0]))),
+        lambda: setattr(panel.alpha, "value", float(rng.choice([0.01, 0.05, 0.2, 2.0]))),
         lambda: setattr(panel.show_ellipsoids, "value", bool(rng.integers(2))),
         lambda: setattr(panel.show_contours, "value", bool(rng.integers(2))),
         lambda: setattr(panel.run, "value", str(rng.choice(["Step", "Reset", "Pause"]))),
