@@ -105,7 +105,7 @@ class ControlPanel:
     ) -> None:
         self.gui = gui
         self.actions = actions
-        self._syncing = False
+        self._sync = threading.local()  # this thread is showing values (set_value)
         self.revert_delay_s = REVERT_DELAY_S
         self._accepted = self._accepted_of(values)
         self._build_simulation(scenarios, values)
@@ -130,8 +130,8 @@ class ControlPanel:
 
         @functools.wraps(fn)
         def wrapped(event: Any) -> None:
-            if self._syncing:
-                return
+            if getattr(self._sync, "on", False):
+                return  # a value the app shows, not a user's
             try:
                 fn(event)
             except Exception as exc:  # report, keep serving
@@ -235,6 +235,7 @@ class ControlPanel:
     def _build_sensor(self, values: PanelValues) -> None:
         gui = self.gui
         with gui.add_folder("Sensor"):
+            self._noise_shown = noise_label(values.noise_mode)
             self.noise = gui.add_dropdown(
                 "Noise",
                 tuple(NOISE_MODES),
@@ -263,7 +264,11 @@ class ControlPanel:
 
         @self._guard
         def on_noise(_: Any) -> None:
-            self.actions.set_noise_mode(NOISE_MODES[str(self.noise.value)])
+            label = str(self.noise.value)
+            if label not in NOISE_MODES:
+                self.set_value(self.noise, self._noise_shown)
+                raise ValueError(f"unknown noise handling {label!r}")
+            self.actions.set_noise_mode(NOISE_MODES[label])
 
         self.noise.on_update(on_noise)
         self.sigma.on_update(
@@ -349,11 +354,11 @@ class ControlPanel:
 
     def set_value(self, handle: Any, value: Any) -> None:
         """Show a value without firing the control's action."""
-        self._syncing = True
+        self._sync.on = True  # viser runs the callbacks at once, in this thread
         try:
             handle.value = value
         finally:
-            self._syncing = False
+            self._sync.on = False
 
     def show(self, values: PanelValues) -> None:
         """Show a scenario's values (after loading it)."""
@@ -362,7 +367,8 @@ class ControlPanel:
         self.set_value(self.formulation, formulation_label(values.formulation))
         self.set_value(self.S_a, values.S_a)
         self.set_value(self.k_msi, values.k_msi)
-        self.set_value(self.noise, noise_label(values.noise_mode))
+        self._noise_shown = noise_label(values.noise_mode)
+        self.set_value(self.noise, self._noise_shown)
         self.sigma.label = f"σ ({values.sigma_unit})"
         self.set_value(self.sigma, values.sigma)
         self.set_value(self.alpha, values.alpha)

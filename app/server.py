@@ -32,7 +32,14 @@ from typing import Any
 import numpy as np
 import viser
 
-from app.gui import DEFAULT_SIGMA, SPEED_RANGE, ControlPanel, PanelValues, noise_label
+from app.gui import (
+    DEFAULT_SIGMA,
+    SIGMA_RANGE,
+    SPEED_RANGE,
+    ControlPanel,
+    PanelValues,
+    noise_label,
+)
 from app.live_plots import LivePlots
 from app.scene import TRACE_POINTS, Frame, SceneView, task_pose
 from planner.interaction import InteractiveAgents
@@ -67,7 +74,7 @@ def load(name: str, options: RunOptions | None = None) -> _Loaded:
         scenario,
         options or RunOptions(stop_at_goal=False),
         mode=None,
-        sigma=base.noise_sigma or DEFAULT_SIGMA,
+        sigma=min(base.noise_sigma or DEFAULT_SIGMA, SIGMA_RANGE[1]),  # what the slider shows
     )
     return _Loaded(scenario, agents, sim)
 
@@ -344,7 +351,7 @@ class DemoApp:
             self.sim.set_options(options)
             self.plots.set_S_a(self.sim.config.safety.S_a)
             values = self._panel_values()
-        self.panel.show(values)  # what is in effect (the chance modes keep candidate 2)
+            self.panel.show(values)  # what is in effect (the chance modes keep candidate 2)
         what = ", ".join(f"{k} = {v}" for k, v in changes.items())
         forced = "candidate" in changes and changes["candidate"] != values.candidate
         note = f" (the chance constraints keep candidate {values.candidate})" if forced else ""
@@ -357,7 +364,7 @@ class DemoApp:
             settings = {"mode": sim.mode, "sigma": sim.sigma, "alpha": sim.alpha, **changes}
             sim.set_noise(settings["mode"], settings["sigma"], settings["alpha"])
             values = self._panel_values()
-        self.panel.show(values)
+            self.panel.show(values)  # under the lock: a later change cannot be overwritten
         self.report(
             f"sensor: {noise_label(values.noise_mode)}, σ = {values.sigma:g} {values.sigma_unit}"
             + (f", α = {values.alpha:g}" if values.noise_mode in ("chance", "kf_chance") else "")

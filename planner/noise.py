@@ -244,14 +244,24 @@ class NoisySimulation(Simulation):
 
     def set_noise(self, mode: str | None, sigma: float, alpha: float | None = None) -> None:
         """Change the noise handling and σ during a run (the browser demo); ``mode=None``:
-        exact sensing. The robot's state and log stay; the sensor and the estimator are new
-        from the next measurement on (a Kalman filter initialises there); the chance modes
-        force candidate 2 and bring their decision maker, the others the plain one."""
+        exact sensing. The robot's state and log stay; the sensor follows at the next
+        measurement. The estimator is rebuilt (its history lost: a Kalman filter initialises
+        at the next measurement) only when the mode changes or a value the mode uses does (σ
+        in kf and the chance modes, α in the chance modes). The chance modes force candidate 2
+        (it stays when they are left) and bring their decision maker, the others the plain
+        one."""
+        old = (self.mode, self.sigma, self.alpha)
         self.mode, self.sigma, self.alpha = self._checked(
             mode, sigma, self.alpha if alpha is None else alpha
         )
         self.sensor = self._sensor()
-        self.estimator = self._mode_estimator()
+        uses_sigma = self.mode in ("kf", *CHANCE_MODES)
+        if (
+            old[0] != self.mode
+            or (uses_sigma and old[1] != self.sigma)
+            or (self.mode in CHANCE_MODES and old[2] != self.alpha)
+        ):
+            self.estimator = self._mode_estimator()
         forced = self._force(self.options)
         if forced != self.options:
             super().set_options(forced)

@@ -179,3 +179,28 @@ def test_noise_can_be_switched_during_a_run(two_link_hrc) -> None:
     assert isinstance(sim.estimator, TaskSpaceEstimator)
     sim.run(3)
     assert sim.prediction is not None and sim.prediction.momentum_margin is None
+
+
+def test_the_estimator_is_kept_unless_its_mode_or_values_change(two_link_hrc) -> None:
+    """set_noise rebuilds the estimator (losing the agents' history) only when the mode changes
+    or a value that mode uses does: σ in kf and the chance modes, α in the chance modes."""
+    sim = NoisySimulation(two_link_hrc, RunOptions(), mode=None)
+    sim.run(9)
+
+    def rebuilt(mode: str | None, sigma: float, alpha: float | None = None) -> bool:
+        before = sim.estimator
+        sim.set_noise(mode, sigma, alpha)
+        return sim.estimator is not before
+
+    assert not rebuilt(None, 0.02)  # exact sensing uses neither
+    assert not rebuilt(None, 0.02, 0.1)
+    assert rebuilt("kf", 0.02)
+    assert not rebuilt("kf", 0.02, 0.2)  # kf has no α
+    assert rebuilt("kf", 0.01)
+    assert not rebuilt("kf", 0.01)
+    assert rebuilt("none", 0.01)
+    assert not rebuilt("none", 0.03, 0.05)  # the raw estimate (4.1) uses neither
+    assert rebuilt("chance", 0.03)
+    assert rebuilt("chance", 0.03, 0.1)
+    assert not rebuilt("chance", 0.03, 0.1)
+    assert rebuilt("kf_chance", 0.03)

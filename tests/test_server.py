@@ -389,3 +389,12 @@ def test_sensor_units_follow_the_scenario(fresh: DemoApp) -> None:
     assert "rad" in status_markdown(app.status())
     app.panel.scenario.value = "two_link_hrc"
     assert app.panel.sigma.label == "σ (m)"
+
+
+def test_a_noise_mode_the_dropdown_does_not_offer_is_shown_back(fresh: DemoApp) -> None:
+    app = fresh
+    app.panel.noise.value = noise_label("kf")
+    app.panel.noise.value = "kalman"
+    assert app.sim.mode == "kf" and app.messages[-1].startswith("**Error:**")
+    assert "unknown noise handling 'kalman'" in app.messages[-1]
+    assert app.panel.noise.value == noise_label("kf")  # the dropdown shows the mode in effect
