@@ -239,7 +239,7 @@ class ControlPanel:
             self.noise = gui.add_dropdown(
                 "Noise",
                 tuple(NOISE_MODES),
-                initial_value=noise_label(values.noise_mode),
+                initial_value=self._noise_shown,
                 hint="measurement noise of the agents (a master robot: of its joints) every "
                 "T_c steps, and how the planner handles it (Chapter 6); the chance modes use "
                 "candidate 2",

@@ -38,12 +38,11 @@ from app.gui import (
     SPEED_RANGE,
     ControlPanel,
     PanelValues,
-    noise_label,
 )
 from app.live_plots import LivePlots
 from app.scene import TRACE_POINTS, Frame, SceneView, task_pose
 from planner.interaction import InteractiveAgents
-from planner.noise import NoisySimulation
+from planner.noise import CHANCE_MODES, NoisySimulation
 from planner.safety import evaluate
 from planner.scenario import Scenario, list_scenarios, load_scenario
 from planner.simulation import RunOptions, Simulation
@@ -150,6 +149,11 @@ class DemoApp:
         return self.loaded.scenario
 
     @property
+    def sigma_unit(self) -> str:
+        """Unit of σ: the master robot's joints (rad) or the agent centres (m) are measured."""
+        return "rad" if self.agents.kind == "robot" else "m"
+
+    @property
     def url(self) -> str:
         return f"http://{self.server.get_host()}:{self.server.get_port()}"
 
@@ -164,7 +168,7 @@ class DemoApp:
             noise_mode=self.sim.mode,
             sigma=self.sim.sigma,
             alpha=self.sim.alpha,
-            sigma_unit="rad" if self.agents.kind == "robot" else "m",
+            sigma_unit=self.sigma_unit,
         )
 
     def _reset_counters(self) -> None:
@@ -363,13 +367,9 @@ class DemoApp:
             sim = self.sim
             settings = {"mode": sim.mode, "sigma": sim.sigma, "alpha": sim.alpha, **changes}
             sim.set_noise(settings["mode"], settings["sigma"], settings["alpha"])
-            values = self._panel_values()
-            self.panel.show(values)  # under the lock: a later change cannot be overwritten
-        self.report(
-            f"sensor: {noise_label(values.noise_mode)}, σ = {values.sigma:g} {values.sigma_unit}"
-            + (f", α = {values.alpha:g}" if values.noise_mode in ("chance", "kf_chance") else "")
-            + ": takes effect at the next replan"
-        )
+            self.panel.show(self._panel_values())  # under the lock: never a stale value
+            text = sensor_text(sim.noise, self.sigma_unit)
+        self.report(f"sensor: {text}: takes effect at the next replan")
 
     def set_noise_mode(self, mode: str | None) -> None:
         self._set_noise(mode=mode)
@@ -563,8 +563,7 @@ class DemoApp:
                 "S_a": sim.config.safety.S_a,
                 "candidate": sim.config.safety.candidate,
                 "formulation": sim.config.formulation,
-                "noise": sim.noise,
-                "sigma_unit": "rad" if self.agents.kind == "robot" else "m",
+                "sensor": sensor_text(sim.noise, self.sigma_unit),
                 "n_safety_constraints": None if plan is None else plan.n_safety_constraints,
                 "solver_status": None if plan is None else plan.status,
                 "fallback": None if plan is None else plan.fallback,
@@ -596,12 +595,12 @@ def _fmt(x: float | None, spec: str = ".3f") -> str:
     return "–" if x is None or not np.isfinite(x) else format(x, spec)
 
 
-def _sensor_text(s: dict[str, Any]) -> str:
-    noise = s.get("noise")
+def sensor_text(noise: dict[str, Any] | None, unit: str) -> str:
+    """The sensor in a few words: "exact", or the mode with σ (and α in the chance modes)."""
     if not noise:
         return "exact"
-    text = f"{noise['mode']}, σ = {noise['sigma']:g} {s.get('sigma_unit', 'm')}"
-    if noise["mode"] in ("chance", "kf_chance"):
+    text = f"{noise['mode']}, σ = {noise['sigma']:g} {unit}"
+    if noise["mode"] in CHANCE_MODES:
         text += f", α = {noise['alpha']:g}"
     return text
 
@@ -619,7 +618,7 @@ def status_markdown(s: dict[str, Any]) -> str:
         + (" (at the goal, at rest)" if s["at_goal"] else "")
         + " |",
         f"| SI now | {_fmt(s['si'])} (S_a = {s['S_a']:g}) |",
-        f"| sensor | {_sensor_text(s)} |",
+        f"| sensor | {s['sensor']} |",
         f"| safety constraints in the QP | {s['n_safety_constraints'] or 0} |",
         f"| solver status | {s['solver_status'] or '–'} |",
         f"| fallbacks | {s['fallbacks']} |",
