@@ -3,7 +3,7 @@
 
     python3 tasks.py demo    # set up and start the browser demo (ellipsafe serve)
     python3 tasks.py test    # set up and run the whole test suite (ruff + pytest)
-    python3 tasks.py setup   # only set up .venv
+    python3 tasks.py setup   # only set up .venv (with the test extras)
 
 Needs nothing but Python >= 3.11 (venv and pip ship with it). Extra arguments after the job are
 passed on (``python3 tasks.py demo --port 8090``, ``python3 tasks.py test -k kinematics``).
@@ -29,20 +29,27 @@ def _run(*cmd: str | Path) -> int:
     return subprocess.call([str(c) for c in cmd], cwd=ROOT)
 
 
-def setup(extras: str) -> None:
-    """Create .venv and (re)install when pyproject.toml changed since the last install."""
+def setup(extras: str = "") -> None:
+    """Create .venv and install ellipsafe (with ``extras``, e.g. "test") unless it already is.
+
+    The stamp records pyproject.toml's digest and the extras installed: a change of
+    pyproject.toml reinstalls, and the demo (no extras) is content with a test install.
+    """
     if not PY.exists():
         print("creating .venv ...", flush=True)
         venv.EnvBuilder(with_pip=True).create(VENV)
-    digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes() + extras.encode()).hexdigest()
-    if STAMP.exists() and STAMP.read_text() == digest:
+    digest = hashlib.sha256((ROOT / "pyproject.toml").read_bytes()).hexdigest()
+    stamp = STAMP.read_text().split() if STAMP.exists() else []
+    if stamp[:1] == [digest] and (not extras or extras in stamp[1:]):
         return
-    print(f"installing ellipsafe[{extras}] into .venv ...", flush=True)
+    target = f".[{extras}]" if extras else "."
+    print(f"installing ellipsafe{target[1:]} into .venv ...", flush=True)
     if _run(PY, "-m", "pip", "install", "-q", "--upgrade", "pip") != 0:
         sys.exit("pip upgrade failed")
-    if _run(PY, "-m", "pip", "install", "-q", "-e", f".[{extras}]") != 0:
+    if _run(PY, "-m", "pip", "install", "-q", "-e", target) != 0:
         sys.exit("installing ellipsafe failed")
-    STAMP.write_text(digest)
+    kept = stamp[1:] if stamp[:1] == [digest] else []
+    STAMP.write_text(" ".join([digest, *sorted({*kept, *([extras] if extras else [])})]))
 
 
 def main() -> None:
@@ -52,7 +59,7 @@ def main() -> None:
     if job == "setup":
         setup("test")
     elif job == "demo":
-        setup("test")
+        setup()
         sys.exit(_run(BIN / "ellipsafe", "serve", *rest))
     elif job == "test":
         setup("test")

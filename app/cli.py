@@ -26,10 +26,32 @@ class _OneLineParser(argparse.ArgumentParser):
 def _add_run(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="run a scenario headless and write log.json / summary.json")
     p.add_argument("scenario", help="scenario name (static_scenarios/) or path to a .toml file")
-    p.add_argument("--formulation", choices=("qp", "qps", "nlp"), default="qps")
-    p.add_argument("--candidate", type=int, choices=(1, 2), default=None)
-    p.add_argument("--steps", type=positive_int, default=None, help="run exactly this many steps")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<scenario>)")
+    p.add_argument(
+        "--formulation",
+        choices=("qp", "qps", "nlp"),
+        default="qps",
+        help="QP (section 4.4.3), QPS (section 4.6) or the NLP (4.10) (default qps)",
+    )
+    p.add_argument(
+        "--candidate",
+        type=int,
+        choices=(1, 2),
+        default=None,
+        help="safety-index candidate (3.14) or (3.16) (default: the scenario's params.candidate)",
+    )
+    p.add_argument(
+        "--steps",
+        type=positive_int,
+        default=None,
+        help="run exactly this many steps (default: until the goal or the scenario's max_steps)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output folder (default runs/<scenario>_<formulation>_c<candidate>, with the "
+        "options that differ from the defaults appended; see README)",
+    )
     p.add_argument("--plots", action="store_true", help="also write path/SI/jerk PNG figures")
     p.add_argument(
         "--estimator",
@@ -58,6 +80,30 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_run)
 
 
+def default_run_folder(
+    name: str, args: argparse.Namespace, candidate: int, noise: dict | None
+) -> Path:
+    """runs/<scenario>_<formulation>_c<candidate>, then one part per option off its default.
+
+    So that a run with ``--estimator``, ``--realtime``, ``--lookahead`` or noise does not
+    overwrite the plain run's log: e.g. ``runs/two_link_hrc_qps_c1_kf_sigma0.005_seed3``.
+    """
+    from planner.noise import CHANCE_MODES
+
+    parts = [name, args.formulation, f"c{candidate}"]
+    if args.estimator != "ca":
+        parts.append(args.estimator)
+    if args.realtime:
+        parts.append("rt")
+    if args.lookahead is not None:
+        parts.append(f"lookahead{args.lookahead}")
+    if noise is not None:
+        parts += [noise["mode"], f"sigma{noise['sigma']:g}", f"seed{noise['seed']}"]
+        if noise["mode"] in CHANCE_MODES:
+            parts.append(f"alpha{noise['alpha']:g}")
+    return Path("runs") / "_".join(parts)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -84,10 +130,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     with tqdm(total=total, desc=f"{scenario.name} {args.formulation}", unit="step") as bar:
         sim.run(total, progress=lambda _k: bar.update(1))
     doc = log_document(sim, noise=noise)
-    out = (
-        args.out
-        or Path("runs") / f"{scenario.name}_{args.formulation}_c{sim.config.safety.candidate}"
-    )
+    out = args.out or default_run_folder(scenario.name, args, sim.config.safety.candidate, noise)
     write_run(out, doc)
     if args.plots:
         from app.plots import write_plots
@@ -116,9 +159,15 @@ def _port(text: str) -> int:
 
 def _add_serve(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="browser demo: the live planner on a viser server")
-    p.add_argument("--scenario", default="two_link_hrc", help="scenario to start with")
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on")
-    p.add_argument("--port", type=_port, default=8080, help="port (0: any free port)")
+    p.add_argument(
+        "--scenario", default="two_link_hrc", help="scenario to start with (default two_link_hrc)"
+    )
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)",
+    )
+    p.add_argument("--port", type=_port, default=8080, help="port (default 8080; 0: any free port)")
     p.set_defaults(func=cmd_serve)
 
 

@@ -316,3 +316,28 @@ def test_run_realtime_logs_deadline_hits(tmp_path: Path) -> None:
     replans = json.loads((out / "log.json").read_text())["replans"]
     assert len(replans) == 5
     assert all(isinstance(r["deadline_hit"], bool) for r in replans)
+
+
+def test_default_run_folder_keeps_runs_with_other_options_apart(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Without ``--out`` a noisy (or cv, or real-time) run keeps the plain run's log."""
+    import json
+
+    from app.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    plain = ["run", "two_link_hrc", "--steps", "3"]
+    assert main(plain) == 0
+    assert main([*plain, "--noise", "kf", "--noise-sigma", "0.01", "--seed", "4"]) == 0
+    assert main([*plain, "--noise", "chance", "--estimator", "cv", "--realtime"]) == 0
+    runs = tmp_path / "runs"
+    assert sorted(p.name for p in runs.iterdir()) == [
+        "two_link_hrc_qps_c1",
+        "two_link_hrc_qps_c1_kf_sigma0.01_seed4",
+        "two_link_hrc_qps_c2_cv_rt_chance_sigma0_seed0_alpha0.05",
+    ]
+    plain_log = json.loads((runs / "two_link_hrc_qps_c1" / "log.json").read_text())
+    assert plain_log["noise"] == {"mode": "none", "sigma": 0.0}
+    noisy = json.loads((runs / "two_link_hrc_qps_c1_kf_sigma0.01_seed4" / "log.json").read_text())
+    assert noisy["noise"]["mode"] == "kf" and noisy["noise"]["seed"] == 4

@@ -37,7 +37,6 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 DOCKERFILE = ROOT / "Dockerfile"
 DOCKERIGNORE = ROOT / ".dockerignore"
-DOCS = ROOT / "docs" / "docker.md"  # the README's "Docker" section until merged there
 START_TIMEOUT = 90.0  # s until the server answers (imports of cvxpy, viser, …)
 STOP_TIMEOUT = 5.0  # s from the stop signal to the exit
 ACCEPTED_EXIT = {0, -signal.SIGTERM, 130}  # clean; killed by SIGTERM; KeyboardInterrupt
@@ -272,12 +271,10 @@ def test_dockerfile_cmd_expose_healthcheck_and_env_agree() -> None:
 
 
 def docker_docs() -> str:
-    """docs/docker.md, or the "## Docker" section of README.md once it is merged there."""
-    if DOCS.exists():
-        return DOCS.read_text()
+    """The "## Docker" section of README.md."""
     readme = (ROOT / "README.md").read_text()
     match = re.search(r"^## Docker\b.*?(?=^## |\Z)", readme, re.M | re.S)
-    assert match, "README.md has no '## Docker' section (and docs/docker.md is gone)"
+    assert match, "README.md has no '## Docker' section"
     return match.group(0)
 
 
