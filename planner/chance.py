@@ -1,7 +1,9 @@
 """Chance constraints (6.5)–(6.44) in deterministic form: the inflated agent ellipsoids of the
-DSI constraint (6.32), the momentum margin of the MSI constraint (6.44), the estimator that
-attaches both to a prediction, and the decision maker whose true rows include the margin (the
-``chance`` and ``kf_chance`` modes of :mod:`planner.noise`).
+DSI constraint (6.32), the momentum margin of the MSI constraint (6.44) and the estimator that
+attaches both to a prediction (the ``chance`` and ``kf_chance`` modes of :mod:`planner.noise`).
+Every decision maker (QP, QPS, NLP) reads them from the prediction: the inflated ellipsoids as
+the agents' planning matrices, the margin through ``evaluate(..., p_margin=...)`` in the true
+and the linearised momentum rows alike.
 
 Limitation of (6.31)–(6.32) (documented in docs/noise_sweep.md)
     The inflated ellipsoid covers a Gaussian *point* spread over the agent (6.15)–(6.19): with
@@ -22,7 +24,6 @@ import numpy as np
 from scipy.stats import chi2, norm
 
 from planner.agents import AgentPrediction
-from planner.decision import DecisionMaker
 
 
 def chi2_quantile(p: float, m: int) -> float:
@@ -165,24 +166,3 @@ class ChanceEstimator:
         pred = self.base.predict(*args)
         pos, vel = self.covariances(len(pred.centers))
         return chance_prediction(pred, vel, self.dt, self.alpha, pos, inflation=self.inflation)
-
-
-class ChanceDecisionMaker(DecisionMaker):
-    """:class:`~planner.decision.DecisionMaker` whose nonlinear rows include the margin (6.44).
-
-    The linearised momentum rows of the QP already read p + M_j·margin ≤ c_msi, but the true
-    rows g (which QPS selects from and the verification checks) are the margin-free (4.19b).
-    Here g_b uses s = p + M_j·margin in place of p: k_msi s|s|/d² (candidate 2; candidate 1 adds
-    k_dsi/d²), which is ≤ S_a exactly when s ≤ c_msi (6.41)–(6.44). Without a margin the rows
-    are the parent's.
-    """
-
-    def rows_from_terms(self, terms: Any, pred: AgentPrediction, N: int) -> np.ndarray:
-        if pred.momentum_margin is None:
-            return super().rows_from_terms(terms, pred, N)
-        sp = self.config.safety
-        s = terms.p + self.robot.mass[None, :, None] * pred.momentum_margin[:N, None, :]
-        g_b = sp.k_msi * s * np.abs(s) / np.maximum(terms.d2, sp.d2_floor)
-        if sp.candidate == 1:
-            g_b = g_b + terms.g_a
-        return np.concatenate([terms.g_a.reshape(N, -1), g_b.reshape(N, -1)], axis=1)

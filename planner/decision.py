@@ -25,7 +25,7 @@ import numpy as np
 from planner.agents import AgentPrediction
 from planner.qp import PAD_RHS, QPProblem, QPWeights
 from planner.robot import Robot
-from planner.safety import SafetyParams, evaluate
+from planner.safety import SafetyParams, SafetyTerms, evaluate
 
 
 @dataclass(frozen=True)
@@ -240,11 +240,17 @@ def _normalised_rows(
     return grad * scale[..., None], rhs * scale, relaxable * scale
 
 
-def _momentum_margin(robot: Robot, pred: AgentPrediction, N: int) -> np.ndarray | float:
+def momentum_margin(robot: Robot, pred: AgentPrediction, N: int) -> np.ndarray | float:
     """M_j Φ⁻¹(1 − α) σ_p of (6.44) per (k, j, i), or 0 without chance constraints."""
     if pred.momentum_margin is None:
         return 0.0
     return robot.mass[None, :, None] * pred.momentum_margin[:N, None, :]
+
+
+def rows_from_terms(terms: SafetyTerms, N: int) -> np.ndarray:
+    """g (N, R) = [g_a of (4.16a)/(4.19a), g_b of (4.16b)/(4.19b)] from evaluated terms (g_b
+    with the momentum margin of (6.44) when ``evaluate`` was given one)."""
+    return np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
 
 
 class DecisionMaker:
@@ -260,7 +266,7 @@ class DecisionMaker:
         # Safety-block capacity per step: (distance rows on q alone, momentum rows); the QPS
         # block starts small and doubles when a selection outgrows it.
         cap = self.n_pairs if config.formulation == "qp" else min(self.n_pairs, 8)
-        self._capacity = (cap, cap)
+        self._capacity = self._initial_capacity = (cap, cap)
         self.n_lookahead = (
             2 * config.lookahead_samples * robot.n_ell * min(n_agents, LOOKAHEAD_AGENTS)
             if config.lookahead_steps > 0
@@ -310,7 +316,17 @@ class DecisionMaker:
         return soft
 
     def reset(self) -> None:
-        """Forget the previous plan and the QPS selection."""
+        """Forget the previous plan, the QPS selection and the solvers' history: the next run
+        repeats the one a new DecisionMaker would make (a grown QPS block is rebuilt at its
+        initial size)."""
+        if self._capacity != self._initial_capacity:
+            self._capacity = self._initial_capacity
+            self.qp = self._build(*self._capacity)
+            self._soft = self._build_soft(*self._capacity)
+        self.qp.reset()
+        if self._soft is not None:
+            self._soft.reset()
+        self.rebuilds = 0
         self.prev = None
         self._selected = [np.zeros(0, int) for _ in range(self.config.N)]
         self._margin = np.zeros((self.config.N, self.n_rows))
@@ -363,13 +379,14 @@ class DecisionMaker:
         self, z_lin: np.ndarray, pred: AgentPrediction
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Values c (N, R), gradients m (N, R, 2n) and bounds (N, R) of every candidate row,
-        and the true rows g (N, R) at z_lin (:meth:`rows_from_terms`, for the QPS selection).
+        and the true rows g (N, R) at z_lin (:func:`rows_from_terms`, for the QPS selection).
 
         Row r of step k reads c_kr + m_krᵀ (z_(k) − z_k^0) ≤ bound_kr: (4.20) with (4.21)/(4.22)
         (``rows="thesis"``, bound S_a) or the scaled form (bound 0 or −k_dsi/S_a).
         """
         n, N, sp = self.robot.n, self.config.N, self.config.safety
         state = self.robot.link_state(z_lin[:, :n], z_lin[:, n:])
+        margin = momentum_margin(self.robot, pred, N)
         terms = evaluate(
             self.robot,
             state,
@@ -378,15 +395,16 @@ class DecisionMaker:
             pred.velocities,
             sp,
             gradients=True,
+            p_margin=margin,
         )
-        g = self.rows_from_terms(terms, pred, N)
+        g = rows_from_terms(terms, N)
         if self.config.rows == "thesis":
             c = np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
             grad = np.concatenate(
                 [terms.grad_a.reshape(N, -1, 2 * n), terms.grad_b.reshape(N, -1, 2 * n)], axis=1
             )
             return c, grad, np.full_like(c, sp.S_a), g
-        c_a, g_a, c_b, g_b = _scaled_rows(terms, sp, _momentum_margin(self.robot, pred, N))
+        c_a, g_a, c_b, g_b = _scaled_rows(terms, sp, margin)
         c = np.concatenate([c_a.reshape(N, -1), c_b.reshape(N, -1)], axis=1)
         grad = np.concatenate([g_a.reshape(N, -1, 2 * n), g_b.reshape(N, -1, 2 * n)], axis=1)
         return c, grad, self._scaled_bounds(N, c_a[0].size), g
@@ -398,12 +416,15 @@ class DecisionMaker:
         n, N, sp = self.robot.n, len(z), self.config.safety
         state = self.robot.link_state(z[:, :n], z[:, n:])
         P = pred.planning_matrices[:N]
-        t = evaluate(self.robot, state, pred.centers[:N], P, pred.velocities[:N], sp)
+        margin = momentum_margin(self.robot, pred, N)
+        t = evaluate(
+            self.robot, state, pred.centers[:N], P, pred.velocities[:N], sp, p_margin=margin
+        )
         if self.config.rows == "thesis":
-            c = np.concatenate([t.g_a.reshape(N, -1), t.g_b.reshape(N, -1)], axis=1)
+            c = rows_from_terms(t, N)
             return c, None, np.full_like(c, sp.S_a)
         c_msi, _ = _momentum_bound(t.d2, sp)
-        c_b = t.p - c_msi + _momentum_margin(self.robot, pred, N)
+        c_b = t.p - c_msi + margin
         c_a, c_b = -t.d2.reshape(N, -1), c_b.reshape(N, -1)
         return np.concatenate([c_a, c_b], axis=1), None, self._scaled_bounds(N, c_a.shape[1])
 
@@ -436,7 +457,7 @@ class DecisionMaker:
         q_end = np.broadcast_to(z_lin[N - 1, :n], (S, n))
         state = self.robot.link_state(q_end, np.zeros_like(q_end))
         terms = evaluate(self.robot, state, centers, P, vel, sp, gradients=True)
-        margin = _momentum_margin(self.robot, pred, N)
+        margin = momentum_margin(self.robot, pred, N)
         c_a, g_a, c_b, g_b = _scaled_rows(terms, sp, margin[N - 1] if np.ndim(margin) else margin)
         b = self._scaled_bounds(1, 1)[0]  # (distance, momentum) bounds with the back-off
         c = np.stack([c_a, c_b])  # (2, S, N_e, N_o)
@@ -480,13 +501,9 @@ class DecisionMaker:
         state = self.robot.link_state(z[:, :n], z[:, n:])
         terms = evaluate(
             self.robot, state, pred.centers[:N], pred.planning_matrices[:N], pred.velocities[:N],
-            self.config.safety,
+            self.config.safety, p_margin=momentum_margin(self.robot, pred, N),
         )  # fmt: skip
-        return self.rows_from_terms(terms, pred, N)
-
-    def rows_from_terms(self, terms: Any, pred: AgentPrediction, N: int) -> np.ndarray:
-        """g (N, R) = [g_a of (4.16a)/(4.19a), g_b of (4.16b)/(4.19b)] from evaluated terms."""
-        return np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
+        return rows_from_terms(terms, N)
 
     def _fill_safety(
         self, c: np.ndarray, grad: np.ndarray, bound: np.ndarray, z_lin: np.ndarray

@@ -14,7 +14,15 @@ import numpy as np
 from scipy.optimize import minimize
 
 from planner.agents import AgentPrediction
-from planner.decision import DecisionMaker, Goal, PlannerConfig, ReplanResult, rollout
+from planner.decision import (
+    DecisionMaker,
+    Goal,
+    PlannerConfig,
+    ReplanResult,
+    momentum_margin,
+    rollout,
+    rows_from_terms,
+)
 from planner.qp import discrete_model
 from planner.robot import Robot
 from planner.safety import evaluate
@@ -92,9 +100,9 @@ class NLPDecisionMaker(DecisionMaker):
         state = self.robot.link_state(z[:, :n], z[:, n:])
         t = evaluate(
             self.robot, state, pred.centers, pred.planning_matrices, pred.velocities, cfg.safety,
-            gradients=True,
+            gradients=True, p_margin=momentum_margin(self.robot, pred, N),
         )  # fmt: skip
-        g = np.concatenate([t.g_a.reshape(N, -1), t.g_b.reshape(N, -1)], axis=1)  # (N, R)
+        g = rows_from_terms(t, N)  # (N, R), g_b with the margin (6.44) in the chance modes
         dg = np.concatenate(
             [t.grad_a.reshape(N, -1, 2 * n), t.grad_b.reshape(N, -1, 2 * n)], axis=1
         )  # (N, R, 2n)

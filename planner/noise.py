@@ -34,9 +34,10 @@ Noise handling (``mode``)
         inflation of :func:`~planner.chance.inflated_matrices` (conservative where (6.31) is
         not, see :mod:`planner.chance`).
 
-    In the chance modes the candidate is forced to 2 and the QP/QPS decision maker is a
-    :class:`~planner.chance.ChanceDecisionMaker`, whose nonlinear rows (QPS selection,
-    verification) include the momentum margin that the linearised rows already carry.
+    In the chance modes the candidate is forced to 2. The prediction carries the inflated
+    ellipsoids and the momentum margin; every decision maker (QP, QPS, NLP) puts the margin
+    into its true rows (QPS selection, verification) and its linearised ones alike
+    (``evaluate(..., p_margin=...)``).
 
 Velocity-noise covariance Σ of (6.2), derived from σ
     The constant-velocity estimate (4.1) from two measurements T_c steps apart,
@@ -61,8 +62,7 @@ from typing import Any
 import numpy as np
 
 from planner.agents import JointSpaceEstimator, TaskSpaceEstimator
-from planner.chance import ChanceDecisionMaker, ChanceEstimator
-from planner.decision import DecisionMaker
+from planner.chance import ChanceEstimator
 from planner.kalman import JointSpaceKalmanEstimator, TaskSpaceKalmanEstimator, kalman_for
 from planner.scenario import Scenario
 from planner.simulation import RunOptions, Simulation
@@ -189,8 +189,7 @@ class NoisySimulation(Simulation):
     """:class:`~planner.simulation.Simulation` with a noisy sensor and a noise-handling mode.
 
     The estimator is re-created by :meth:`reset` (the parent's reset builds the exact one). In
-    the chance modes (``chance``, ``kf_chance``) the candidate is forced to 2 (section 6.3.1)
-    and the QP/QPS decision maker is a :class:`~planner.chance.ChanceDecisionMaker`.
+    the chance modes (``chance``, ``kf_chance``) the candidate is forced to 2 (section 6.3.1).
     :meth:`set_noise` changes the mode and σ during a run (the browser demo).
 
     Args:
@@ -219,7 +218,6 @@ class NoisySimulation(Simulation):
             mode, scenario.noise_sigma if sigma is None else sigma, alpha
         )
         super().__init__(scenario, self._force(options or RunOptions()), sensor=self._sensor())
-        self._wrap_decision()
 
     @staticmethod
     def _checked(mode: str | None, sigma: float, alpha: float) -> tuple[str | None, float, float]:
@@ -248,8 +246,7 @@ class NoisySimulation(Simulation):
         measurement. The estimator is rebuilt (its history lost: a Kalman filter initialises
         at the next measurement) only when the mode changes or a value the mode uses does (σ
         in kf and the chance modes, α in the chance modes). The chance modes force candidate 2
-        (it stays when they are left) and bring their decision maker, the others the plain
-        one."""
+        (it stays when they are left)."""
         old = (self.mode, self.sigma, self.alpha)
         self.mode, self.sigma, self.alpha = self._checked(
             mode, sigma, self.alpha if alpha is None else alpha
@@ -265,20 +262,11 @@ class NoisySimulation(Simulation):
         forced = self._force(self.options)
         if forced != self.options:
             super().set_options(forced)
-        self._wrap_decision()
 
     def _force(self, options: RunOptions) -> RunOptions:
         if self.mode in CHANCE_MODES and options.candidate != 2:
             return dataclasses.replace(options, candidate=2)
         return options
-
-    def _wrap_decision(self) -> None:
-        """The QP/QPS decision maker of the mode (an NLP one is left alone)."""
-        d, chance = self.decision, self.mode in CHANCE_MODES
-        if chance and type(d) is DecisionMaker:
-            self.decision = ChanceDecisionMaker(d.robot, d.config, d.goal, d.n_agents)
-        elif not chance and type(d) is ChanceDecisionMaker:
-            self.decision = DecisionMaker(d.robot, d.config, d.goal, d.n_agents)
 
     def _mode_estimator(self) -> Any:
         if self.mode is None:
@@ -291,7 +279,6 @@ class NoisySimulation(Simulation):
 
     def set_options(self, options: RunOptions) -> None:
         super().set_options(self._force(options))
-        self._wrap_decision()
 
 
 def make_noisy_simulation(

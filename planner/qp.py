@@ -319,6 +319,14 @@ class QPProblem:
         if self._compiled is None:
             self._compiled = CompiledOSQP(self.problem, OSQP_SETTINGS)
 
+    def reset(self) -> None:
+        """Forget the solver's history (warm start and the rest, :meth:`CompiledOSQP.reset`);
+        the compiled problem is kept."""
+        if self._compiled is not None:
+            self._compiled.reset()
+        for var in self.problem.variables():  # CVXPY's own warm start (``fast=False``)
+            var.save_value(None)
+
     def solve(self, *, fast: bool = True, time_limit: float | None = None) -> str:
         """Solve with OSQP, warm-started from the previous solution; returns a CVXPY status.
 
@@ -466,14 +474,19 @@ class CompiledOSQP:
         self._P = sp.csc_matrix(sp.triu(sp.csc_array(P), format="csc"))
         self._P.sort_indices()
         self.settings = settings
+        nnz_per_row = np.bincount(a_rows, minlength=n_rows)
+        self._coupled = np.flatnonzero(nnz_per_row[n_eq:] > 1) + n_eq  # inequality rows
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every solve so far (warm start, stall, costs, counters): the next solve is
+        the one a freshly compiled problem would make, so a reset run repeats a fresh one."""
         self.solver: osqp.OSQP | None = None
         self.last_iterations = 0
         self.last_solver = "osqp"  # or "clarabel": which solver produced the last answer
         self.backup_solves = 0  # Clarabel solves so far
         self._time_limit = 0.0  # OSQP's time_limit setting now in force (0: none)
         self._stalled = False  # Clarabel's last solution rides coupled rows: Clarabel again
-        nnz_per_row = np.bincount(a_rows, minlength=n_rows)
-        self._coupled = np.flatnonzero(nnz_per_row[n_eq:] > 1) + n_eq  # inequality rows
         self._x_last: np.ndarray | None = None  # the last usable solution (any solver)
         self.backup_rounds = 0  # Clarabel solves of the backups so far (≥ backup_solves)
         self._backup_s: float | None = None  # what a backup costs (s), see BACKUP_COST_ITERS
@@ -522,6 +535,7 @@ class CompiledOSQP:
             self._write(None)
             return "solver_error"  # never hand non-finite data to OSQP
         limit = max(float(time_limit), 1e-6) if time_limit else 0.0
+        osqp_skipped = self._stalled
         if self._stalled:  # still riding the rows OSQP could not finish on: Clarabel
             status, x = "user_limit", None
             self.last_iterations = 0
@@ -539,7 +553,12 @@ class CompiledOSQP:
                 self._backup_s = spent  # what a finished backup costs
             else:  # cut short (or failed): it costs at least this much
                 self._backup_s = max(self._backup_s or 0.0, spent)
-            if backup is not None:
+            if backup is None:  # Clarabel failed: OSQP again, now if it was skipped
+                self._stalled = False
+                left = None if not limit else limit - (time.perf_counter() - t_start)
+                if osqp_skipped and (left is None or left > 0):
+                    status, x = self._osqp(P, q, A, lower, upper, max(left or 0.0, 0.0))
+            else:
                 status, x, y = backup
                 self.last_solver = "clarabel"
                 self.backup_solves += 1

@@ -130,6 +130,7 @@ def evaluate(
     params: SafetyParams,
     *,
     gradients: bool = False,
+    p_margin: np.ndarray | float = 0.0,
 ) -> SafetyTerms:
     """Safety index terms and constraints (4.16)/(4.19), optionally with their gradients.
 
@@ -142,6 +143,9 @@ def evaluate(
         params: weights, threshold and candidate.
         gradients: also compute grad_a, grad_b and grad_p (analytic, see the module
             docstring; grad_p shares their per-link rows, so it costs one more small product).
+        p_margin: M_j Φ⁻¹(1 − α) σ_p of the momentum chance constraint (6.44), broadcast to
+            (..., N_e, N_o): MSI‾, g_b and grad_b use s = p + p_margin in place of p, so that
+            g_b ≤ S_a reads s ≤ c_msi (6.41)–(6.44). p, MSI and the SI stay without it.
 
     Returns:
         :class:`SafetyTerms` with the broadcast batch of the state and the agents.
@@ -191,9 +195,9 @@ def evaluate(
     for k in range(1, m):
         dvu += dv[k] * u[k]
     p = robot.mass[:, None] * dvu
-    p_abs = np.abs(p)
     msi = np.square(np.maximum(p, 0.0)) * inv
-    msi_bar = p * p_abs * inv
+    s = p if np.ndim(p_margin) == 0 and p_margin == 0 else p + _flat_pairs(p_margin, batch, nb)
+    msi_bar = s * np.abs(s) * inv
     k_dsi, k_msi = params.k_dsi, params.k_msi
     g_a = k_dsi * inv
     g_b = g_a + k_msi * msi_bar if params.candidate == 1 else k_msi * msi_bar
@@ -202,7 +206,7 @@ def evaluate(
     grad_a = grad_b = grad_p = None
     if gradients:
         yg = np.where(overlap, y, np.stack(y_t))  # x_o stands in for x_t at overlap
-        pieces = (yg, u, dv, dvu, inv_dist, p, d2e)
+        pieces = (yg, u, dv, dvu, inv_dist, s, d2e)  # s: ∂s/∂z = ∂p/∂z
         grads = _gradients(robot, state, params, batch, nb, pieces, momentum=True)
         grad_a, grad_b, grad_p = (gr.reshape(*batch, n_e, n_o, 2 * n) for gr in grads)
     pair = (*batch, n_e, n_o)
@@ -222,6 +226,14 @@ def evaluate(
         grad_b=grad_b,
         grad_p=grad_p,
     )
+
+
+def _flat_pairs(a: np.ndarray | float, batch: tuple[int, ...], nb: int) -> np.ndarray:
+    """A per-pair array broadcast to (..., N_e, N_o) of the batch, as (b, N_e, N_o)."""
+    a = np.asarray(a, dtype=float)
+    if a.ndim < 2:
+        return a  # a scalar (or per-agent row) broadcasts against (b, N_e, N_o) as it is
+    return _flat(a, batch, nb, 2)
 
 
 def _batch(*shapes: tuple[int, ...]) -> tuple[int, ...]:

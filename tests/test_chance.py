@@ -10,7 +10,6 @@ from scipy.stats import norm
 
 from planner.agents import AgentPrediction
 from planner.chance import (
-    ChanceDecisionMaker,
     chance_prediction,
     chi2_quantile,
     inflated_matrices,
@@ -160,9 +159,8 @@ def test_chance_prediction_follows_the_thesis_model() -> None:
 
 
 def test_chance_true_rows_include_the_momentum_margin(two_link_hrc) -> None:
-    """g_b ≤ S_a of ChanceDecisionMaker ⇔ p + M·margin ≤ c_msi (6.41)–(6.44)."""
+    """The true rows g_b ≤ S_a of the chance modes ⇔ p + M·margin ≤ c_msi (6.41)–(6.44)."""
     sim = make_noisy_simulation(two_link_hrc, RunOptions(), mode="chance", sigma=0.005)
-    assert isinstance(sim.decision, ChanceDecisionMaker)
     assert sim.config.safety.candidate == 2
     sim.run(4)
     pred, dec = sim.prediction, sim.decision
@@ -176,3 +174,52 @@ def test_chance_true_rows_include_the_momentum_margin(two_link_hrc) -> None:
     rows_b = slice(g.shape[1] // 2, None)
     S_a = sim.config.safety.S_a
     np.testing.assert_array_equal(g[:, rows_b] <= S_a, c[:, rows_b] <= bound[:, rows_b])
+
+
+def _margin_free_rows(sim, z: np.ndarray, pred: AgentPrediction) -> np.ndarray:
+    from planner.decision import rows_from_terms
+    from planner.safety import evaluate
+
+    n, N = sim.robot.n, len(z)
+    state = sim.robot.link_state(z[:, :n], z[:, n:])
+    terms = evaluate(
+        sim.robot, state, pred.centers[:N], pred.planning_matrices[:N], pred.velocities[:N],
+        sim.config.safety,
+    )  # fmt: skip
+    return rows_from_terms(terms, N)
+
+
+def test_the_thesis_rows_and_the_nlp_carry_the_momentum_margin_too(two_link_hrc) -> None:
+    """The margin (6.44) is not only in the scaled QP rows: the literal (4.21)/(4.22) rows
+    (``rows="thesis"``) linearise the margin's g_b, and the NLP's constraints S_a − g are those
+    of the true rows with the margin (both used the margin-free g_b before)."""
+    sim = make_noisy_simulation(two_link_hrc, RunOptions(), mode="chance", sigma=0.01)
+    sim.run(4)
+    pred, dec = sim.prediction, sim.decision
+    assert pred is not None and pred.momentum_margin is not None
+    rng = np.random.default_rng(3)
+    n, N = sim.robot.n, sim.config.N
+    z = np.concatenate([sim.z[:n] + rng.normal(0, 0.2, (N, n)), rng.normal(0, 1.0, (N, n))], 1)
+    g = dec.true_rows(z, pred)
+    free = _margin_free_rows(sim, z, pred)
+    rows_b = slice(g.shape[1] // 2, None)
+    assert np.abs(g[:, rows_b] - free[:, rows_b]).max() > 0.1  # the margin is there
+    np.testing.assert_array_equal(g[:, : g.shape[1] // 2], free[:, : g.shape[1] // 2])
+    dec.config = dataclasses.replace(dec.config, rows="thesis")
+    c, _, bound, g_lin = dec._safety_rows(z, pred)
+    assert (bound == dec.config.safety.S_a).all()
+    np.testing.assert_allclose(c, g, rtol=1e-12)  # the linearisation's constant is g itself
+    np.testing.assert_allclose(g_lin, g, rtol=1e-12)
+
+    nlp = make_noisy_simulation(
+        two_link_hrc, RunOptions(formulation="nlp"), mode="chance", sigma=0.01
+    )
+    nlp.run(4)
+    pred, dec = nlp.prediction, nlp.decision
+    assert pred is not None and pred.momentum_margin is not None
+    U = rng.normal(0, 2.0, N * n)
+    values, _ = dec._safety(U, nlp.z, pred)
+    z = (dec.Phi @ nlp.z + dec.Gam @ U).reshape(N, 2 * n)
+    S_a = nlp.config.safety.S_a
+    np.testing.assert_allclose(values, S_a - dec.true_rows(z, pred).reshape(-1), rtol=1e-10)
+    assert np.abs(values - (S_a - _margin_free_rows(nlp, z, pred).reshape(-1))).max() > 0.1

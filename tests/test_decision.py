@@ -368,3 +368,20 @@ def test_rollout_is_the_discretised_double_integrator() -> None:
         cur = A @ cur + B @ u[k]
         expected.append(cur)
     np.testing.assert_allclose(rollout(z0, u, dt), np.array(expected), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(("name", "formulation"), [("two_link_hrc", "qps"), ("itri_rrc", "qp")])
+def test_a_reset_run_repeats_a_fresh_run(name: str, formulation: str) -> None:
+    """Simulation.reset (the browser's Reset, the robustness tests' reuse) forgets the solvers'
+    history too (warm start, stall, a grown QPS block): the rerun is bit-identical to a fresh
+    Simulation's run. (It differed from step 3 on itri_rrc QP, by up to 7e-4 rad.)"""
+    scenario = load_scenario(name)
+    options = RunOptions(formulation=formulation, stop_at_goal=False)
+
+    def states(sim: Simulation) -> np.ndarray:
+        return np.array([s.q for s in sim.run(max_steps=150).steps])
+
+    sim = Simulation(scenario, options)
+    states(sim)
+    sim.reset()
+    np.testing.assert_array_equal(states(sim), states(Simulation(scenario, options)))

@@ -7,7 +7,6 @@ import pytest
 
 from planner.agents import TaskSpaceEstimator
 from planner.chance import (
-    ChanceDecisionMaker,
     ChanceEstimator,
 )
 from planner.kalman import (
@@ -98,8 +97,6 @@ def test_noisy_simulation_modes(two_link_hrc, mode: str) -> None:
     assert sim.log.steps == []
     sim.set_options(RunOptions(candidate=1))
     assert sim.config.safety.candidate == (2 if chance else 1)
-    if chance:
-        assert isinstance(sim.decision, ChanceDecisionMaker)
 
 
 def test_chance_without_noise_plans_against_the_agents_themselves(two_link_hrc) -> None:
@@ -165,7 +162,7 @@ def test_noise_can_be_switched_during_a_run(two_link_hrc) -> None:
     assert measured and 0 < np.abs(error).max() < 0.06  # noise of σ = 1 cm, 6σ at most
 
     sim.set_noise("chance", 0.005)
-    assert sim.config.safety.candidate == 2 and type(sim.decision) is ChanceDecisionMaker
+    assert sim.config.safety.candidate == 2
     sim.run(3)
     assert sim.prediction is not None and sim.prediction.momentum_margin is not None
 

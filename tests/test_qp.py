@@ -400,3 +400,25 @@ def test_osqp_infeasibility_is_not_second_guessed() -> None:
     assert qp.solve() == "infeasible"
     assert qp._compiled.backup_solves == 0
     assert qp.u.value is None
+
+
+def test_a_failed_backup_while_stalled_goes_back_to_osqp(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A stall sends the next solve to Clarabel without trying OSQP; if Clarabel then fails
+    (an exception, a numerical error) the same solve falls back to OSQP and the stall ends,
+    instead of returning no solution and staying stalled."""
+    from planner.qp import OSQP_SETTINGS, CompiledOSQP
+
+    x = cp.Variable(2)
+    c, b = cp.Parameter(2), cp.Parameter()
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [cp.sum(x) <= b, x >= -10, x <= 10])
+    compiled = CompiledOSQP(problem, {**OSQP_SETTINGS, "max_iter": 1})
+    c.value, b.value = np.array([1.0, 1.0]), 0.0
+    assert compiled.solve() == "optimal" and compiled.last_solver == "clarabel"
+    assert compiled._stalled  # Clarabel's answer rides x₁ + x₂ ≤ 0
+    compiled.solver.update_settings(max_iter=4000)
+    monkeypatch.setattr(compiled, "_clarabel", lambda *args: None)
+    c.value = np.array([2.0, 1.0])
+    for _ in range(2):
+        assert compiled.solve() == "optimal"
+        assert compiled.last_solver == "osqp" and not compiled._stalled
+        np.testing.assert_allclose(x.value, (0.5, -0.5), atol=1e-4)

@@ -65,6 +65,41 @@ def test_analytic_gradients_match_central_differences(robot: Robot, candidate: i
         assert err[smooth].max() <= 1e-5
 
 
+@pytest.mark.parametrize("candidate", [1, 2])
+def test_a_momentum_margin_enters_g_b_and_its_gradient_only(robot: Robot, candidate: int) -> None:
+    """``p_margin`` (6.44): g_b is (4.16b)/(4.19b) with s = p + margin in place of p, its
+    gradient matches central differences of that formula on margin-free evaluations, and p,
+    MSI, SI and g_a are unchanged."""
+    rng = np.random.default_rng(30 + candidate)
+    params = SafetyParams(k_dsi=1.0, k_msi=25.0, candidate=candidate)
+    q, qd = random_state(rng, robot, (6,))
+    n = robot.n
+    state = robot.link_state(q, qd)
+    centers, P, vel = random_agents(rng, robot, state, 8)
+    margin = rng.uniform(0.0, 0.5, (6, robot.n_ell, 8))
+    t = evaluate(robot, state, centers, P, vel, params, gradients=True, p_margin=margin)
+    plain = evaluate(robot, state, centers, P, vel, params)
+    for key in ("p", "msi", "si", "g_a", "d2"):
+        np.testing.assert_array_equal(getattr(t, key), getattr(plain, key))
+
+    def g_b(z: np.ndarray) -> np.ndarray:
+        tz = evaluate(robot, robot.link_state(z[..., :n], z[..., n:]), centers, P, vel, params)
+        s = tz.p + margin
+        value = params.k_msi * s * np.abs(s) / np.maximum(tz.d2, params.d2_floor)
+        return value + tz.g_a if candidate == 1 else value
+
+    z = np.concatenate([q, qd], axis=-1)
+    np.testing.assert_allclose(t.g_b, g_b(z), rtol=1e-12, atol=1e-12)
+    delta = 1e-6
+    num = np.stack(
+        [(g_b(z + delta * e) - g_b(z - delta * e)) / (2 * delta) for e in np.eye(2 * n)], -1
+    )
+    smooth = (~t.overlap) & (t.d2 > 1e-3) & (np.abs(t.p + margin) > 1e-4)
+    assert smooth.sum() > 0.7 * smooth.size
+    scale = np.maximum(np.abs(num).max(axis=-1, keepdims=True), 1e-8)
+    assert (np.abs(t.grad_b - num) / scale)[smooth].max() <= 1e-5
+
+
 def test_numerical_reference_loop_equals_batch() -> None:
     robot = load_robot("itri_7dof")
     rng = np.random.default_rng(21)
