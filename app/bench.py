@@ -1067,7 +1067,10 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     """Run the bench, write bench.md / bench.csv, print the table and the machine."""
+    from app.output import writable_folder
+
     cfg = config_from_args(args)
+    writable_folder(args.out)  # before the bench, not after it
 
     def say(msg: str) -> None:
         print(f"[bench] {msg}", file=sys.stderr, flush=True)

@@ -107,12 +107,11 @@ def default_run_folder(
 def cmd_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from app.output import writable_folder
     from app.report import log_document, write_run
     from planner.scenario import load_scenario
     from planner.simulation import RunOptions, summarize
 
-    if args.out is not None and args.out.exists() and not args.out.is_dir():
-        raise EllipsafeError(f"--out {args.out}: exists and is not a folder")
     scenario = load_scenario(args.scenario)
     options = RunOptions(
         formulation=args.formulation,
@@ -126,11 +125,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     noise = noise_settings(args, scenario)  # None without --noise / --noise-sigma
     sim = make_simulation(scenario, options, noise)
+    out = args.out or default_run_folder(scenario.name, args, sim.config.safety.candidate, noise)
+    writable_folder(out)  # before the run, not after it
     total = args.steps or scenario.max_steps
     with tqdm(total=total, desc=f"{scenario.name} {args.formulation}", unit="step") as bar:
         sim.run(total, progress=lambda _k: bar.update(1))
     doc = log_document(sim, noise=noise)
-    out = args.out or default_run_folder(scenario.name, args, sim.config.safety.candidate, noise)
     write_run(out, doc)
     if args.plots:
         from app.plots import write_plots
@@ -144,6 +144,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{1e3 * s['replan_time_median_s']:.2f} ms (p99 {1e3 * s['replan_time_p99_s']:.2f} ms), "
         f"fallbacks {s['fallbacks']} → {out}"
     )
+    errors = [r["status"] for r in sim.log.replans if str(r["status"]).startswith("error")]
+    if errors:  # the loop braked and went on; say why (log.json has every one)
+        print(f"{len(errors)} replan(s) failed in the planner, e.g. {errors[0]}", file=sys.stderr)
     return 0
 
 
@@ -219,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
     except EllipsafeError as exc:
         print(f"ellipsafe: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as exc:  # e.g. the disk filled up while writing the results
+        print(f"ellipsafe: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         return 130
 

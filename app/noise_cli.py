@@ -37,6 +37,19 @@ def nonnegative_float(text: str) -> float:
     return value
 
 
+#: Largest σ accepted (m, or rad on a master's joints): 1e300 overflowed the safety index.
+#: The same as :data:`planner.noise.MAX_SIGMA` (literal for the same reason as NOISE_MODES).
+MAX_SIGMA = 1.0
+
+
+def noise_sigma(text: str) -> float:
+    """argparse type of σ: a finite number within [0, MAX_SIGMA]."""
+    value = nonnegative_float(text)
+    if value > MAX_SIGMA:
+        raise argparse.ArgumentTypeError(f"expected a sigma of at most {MAX_SIGMA:g}, got {text!r}")
+    return value
+
+
 def _int_at_least(minimum: int, what: str) -> Callable[[str], int]:
     """argparse type: an integer ≥ ``minimum`` (``what`` names it in the message)."""
 
@@ -80,7 +93,7 @@ def add_noise_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--noise-sigma",
-        type=nonnegative_float,
+        type=noise_sigma,
         default=None,
         metavar="SIGMA",
         help="sensor noise std (m for agent centres, rad for a master robot's joints; default: "

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from app.output import writable_folder, write_json
 from planner.scenario import Scenario
 from planner.simulation import RunLog, Simulation, summarize
 
@@ -73,7 +73,7 @@ def log_document(sim: Simulation, *, noise: dict[str, Any] | None = None) -> dic
 
 
 def write_run(out: Path, doc: dict[str, Any]) -> None:
-    """Write log.json and summary.json into ``out`` (created if needed)."""
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "log.json").write_text(json.dumps(doc))
-    (out / "summary.json").write_text(json.dumps(doc["summary"], indent=2))
+    """Write log.json and summary.json into ``out`` (created if needed), strict JSON."""
+    writable_folder(out)
+    write_json(out / "log.json", doc)
+    write_json(out / "summary.json", doc["summary"], indent=2)

@@ -43,7 +43,7 @@ import numpy as np
 from app.noise_cli import (
     DEFAULT_ALPHA,
     NOISE_MODES,
-    nonnegative_float,
+    noise_sigma,
     positive_int,
     probability,
 )
@@ -452,9 +452,21 @@ def run_specs(
 # --------------------------------------------------------------------------------------------
 
 
+#: Largest --seeds: the runs are listed up front (99999999999999999999 filled 23 GB).
+MAX_SEEDS = 100_000
+
+
+def seed_count(text: str) -> int:
+    """argparse type of --seeds: 1 … MAX_SEEDS."""
+    value = positive_int(text)
+    if value > MAX_SEEDS:
+        raise argparse.ArgumentTypeError(f"expected at most {MAX_SEEDS} seeds, got {value}")
+    return value
+
+
 def _sigma_list(text: str) -> list[float]:
     try:
-        values = [nonnegative_float(t.strip()) for t in text.split(",") if t.strip()]
+        values = [noise_sigma(t.strip()) for t in text.split(",") if t.strip()]
     except argparse.ArgumentTypeError as exc:
         raise argparse.ArgumentTypeError(f"--noise-sigma: {exc}") from None
     if not values:
@@ -475,7 +487,9 @@ def _mode_list(text: str) -> list[str]:
 def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``ellipsafe sweep``."""
     p.add_argument("scenario", help="scenario name (static_scenarios/) or path to a .toml file")
-    p.add_argument("--seeds", type=positive_int, required=True, help="R: seeds 0..R-1")
+    p.add_argument(
+        "--seeds", type=seed_count, required=True, help=f"R: seeds 0..R-1 (at most {MAX_SEEDS})"
+    )
     p.add_argument(
         "--noise-sigma",
         type=_sigma_list,
@@ -547,9 +561,11 @@ def sweep_command(args: argparse.Namespace) -> str:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run the sweep, write the outputs and print the markdown table."""
+    from app.output import writable_folder
     from planner.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)  # a bad name fails here, with one line
+    out = writable_folder(args.out or Path("runs") / f"sweep_{scenario.name}")
     path = Path(args.scenario)
     name = str(path.resolve()) if path.suffix == ".toml" else str(args.scenario)
     specs = make_specs(
@@ -567,7 +583,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     )
     for r in rows:
         r["scenario"] = scenario.name
-    out = args.out or Path("runs") / f"sweep_{scenario.name}"
     table = write_outputs(
         out, rows, command=sweep_command(args), alpha=args.alpha, title=f"{scenario.name} sweep"
     )
@@ -576,7 +591,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if errors:
         print(f"{len(errors)} run(s) failed, e.g. {errors[0]['error']} (see {out / 'runs.csv'})")
     print(f"→ {out}")
-    return 0
+    return 1 if errors else 0  # a table with failed runs in it is not a clean result
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -71,6 +71,9 @@ MODES: tuple[str, ...] = ("none", "kf", "chance", "kf_chance")
 #: Modes that use chance constraints (candidate 2 forced).
 CHANCE_MODES: tuple[str, ...] = ("chance", "kf_chance")
 DEFAULT_ALPHA = 0.05
+#: Largest σ (m, or rad on a master's joints) a sensor may be given; the browser slider ends
+#: at 0.05, a scenario's [noise] sigma and --noise-sigma at this.
+MAX_SIGMA = 1.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -226,8 +229,8 @@ class NoisySimulation(Simulation):
         if not 0.0 < alpha < 1.0:
             raise ValueError(f"alpha must be within (0, 1), got {alpha!r}")
         sigma = float(sigma)
-        if not (np.isfinite(sigma) and sigma >= 0):
-            raise ValueError(f"noise sigma must be finite and non-negative, got {sigma!r}")
+        if not (np.isfinite(sigma) and 0 <= sigma <= MAX_SIGMA):
+            raise ValueError(f"noise sigma must be within [0, {MAX_SIGMA:g}], got {sigma!r}")
         return mode, sigma, float(alpha)
 
     def _sensor(self) -> GaussianSensor | None:

@@ -245,6 +245,8 @@ def _number_list(path: Path, key: str, value: object, length: int | None = None)
     arr = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(arr)):
         raise SpecError(f"{path}: {key} must be finite, got {value!r}")
+    if np.any(np.abs(arr) > SPEC_MAX_MAGNITUDE):
+        raise SpecError(f"{path}: {key} entries must be within ±{SPEC_MAX_MAGNITUDE:g}")
     if length is not None and len(arr) != length:
         raise SpecError(f"{path}: {key} must have {length} entries, got {len(arr)}")
     return arr
@@ -301,6 +303,25 @@ def _check_chain(urdf_path: Path, chain: Chain) -> None:
         raise SpecError(f"{urdf_path}: origin: every xyz and rpy must be finite")
 
 
+#: Largest |value| of a list in a robot spec (m, m/s², …): 1e300 overflowed the safety index.
+SPEC_MAX_MAGNITUDE = 1e4
+#: The keys a robot spec may have, per table (a misspelt key is an error, not ignored).
+SPEC_KEYS = {
+    "": {"name", "urdf", "task_dim", "ee_link", "limits", "ellipsoids"},
+    "limits.": {"acceleration"},
+    "ellipsoids[].": {"link", "origin", "radii", "mass"},
+}
+
+
+def _check_spec_keys(path: Path, table: dict, prefix: str, allowed: set[str]) -> None:
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise SpecError(
+            f"{path}: {prefix}{unknown[0]}: unknown key (expected one of: "
+            f"{', '.join(sorted(allowed))})"
+        )
+
+
 def load_robot(name_or_path: str | Path) -> Robot:
     """Load ``robots/<name>.toml`` (or a spec file path) and its URDF.
 
@@ -316,6 +337,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
             known = ", ".join(sorted(p.stem for p in ROBOTS_DIR.glob("*.toml")))
             raise SpecError(f"unknown robot {str(name_or_path)!r}; known robots: {known}")
     data = read_toml(path, "robot spec")
+    _check_spec_keys(path, data, "", SPEC_KEYS[""])
 
     def get(
         key: str, kind: type | tuple[type, ...], table: dict = data, prefix: str = ""
@@ -345,6 +367,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
             raise
         raise SpecError(f"{path}: ee_link: {exc}") from None
     limits = get("limits", dict)
+    _check_spec_keys(path, limits, "limits.", SPEC_KEYS["limits."])  # type: ignore[arg-type]
     acc = _number_list(path, "limits.acceleration", limits.get("acceleration"), chain.n)  # type: ignore[union-attr]
     if np.any(acc <= 0):
         raise SpecError(f"{path}: limits.acceleration must be positive")
@@ -356,6 +379,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
         pre = f"ellipsoids[{k}]."
         if not isinstance(ell, dict):
             raise SpecError(f"{path}: ellipsoids[{k}] must be a table")
+        _check_spec_keys(path, ell, pre, SPEC_KEYS["ellipsoids[]."])
         try:
             links.append(chain.link_index(str(get("link", str, ell, pre))))
         except SpecError as exc:
@@ -370,8 +394,8 @@ def load_robot(name_or_path: str | Path) -> Robot:
             raise SpecError(f"{path}: {pre}radii out of range (1/r² must be finite and non-zero)")
         radii.append(r)
         mass = get("mass", (int, float), ell, pre)
-        if not np.isfinite(mass) or mass <= 0:  # type: ignore[arg-type]
-            raise SpecError(f"{path}: {pre}mass must be positive and finite")
+        if not (np.isfinite(mass) and 0 < mass <= SPEC_MAX_MAGNITUDE):  # type: ignore[operator]
+            raise SpecError(f"{path}: {pre}mass must be within (0, {SPEC_MAX_MAGNITUDE:g}]")
         masses.append(float(mass))  # type: ignore[arg-type]
     return Robot(
         name=name,

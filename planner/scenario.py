@@ -59,7 +59,29 @@ from planner.world import (
 POSE_TOL = 1e-4
 
 _REQUIRED_PARAMS = ("k_dsi", "k_msi", "S_a", "k_p_factor", "k_po", "k_pns", "k_u", "epsilon")
-_POSITIVE_PARAMS = ("k_dsi", "k_msi", "S_a", "k_p_factor", "k_po", "k_u", "epsilon")
+#: Accepted range of every number of [params]: wide around the dissertation's Tables 5.1/5.3,
+#: narrow enough that the QP stays solvable (k_dsi = 1e300 or S_a = 1e-300 made every OSQP
+#: setup fail and the robot brake at every replan, silently).
+PARAM_RANGES: dict[str, tuple[float, float]] = {
+    "k_dsi": (1e-3, 1e4),
+    "k_msi": (1e-3, 1e4),
+    "S_a": (1e-2, 1e2),
+    "k_p_factor": (1e-3, 1e4),
+    "k_po": (1e-4, 1e2),  # m²
+    "k_pns": (0.0, 1e3),
+    "k_u": (1e-6, 1e2),
+    "k_v": (0.0, 1e3),
+    "epsilon": (1e-3, 10.0),
+}
+#: Ranges of the top-level numbers (dt in s) and counts that keep a load and a run bounded.
+DT_RANGE = (1e-4, 1.0)
+N_RANGE = (2, 200)  # N = 1 leaves (4.25) without a J_p block: nothing to plan
+MAX_STEPS_LIMIT = 1_000_000
+MAX_CYCLES = 1000  # master-robot route repetitions (its path is sampled at load)
+MAX_WAYPOINTS = 100
+#: Largest |value| of any other number in a scenario (m, s, rad, m/s): 1e300 overflowed the
+#: safety index to NaN.
+MAX_MAGNITUDE = 1e4
 
 
 @dataclass(frozen=True)
@@ -159,7 +181,9 @@ class _Reader:
         *,
         positive: bool = False,
         nonnegative: bool = False,
+        within: tuple[float, float] | None = None,
     ) -> float:
+        """A finite number (optionally > 0 or ≥ 0) within ``within`` or ±MAX_MAGNITUDE."""
         value = self.get(table, key, prefix, default)
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise self.fail(prefix + key, f"must be a number, got {type(value).__name__}")
@@ -170,16 +194,28 @@ class _Reader:
             raise self.fail(prefix + key, f"must be positive, got {value:g}")
         if nonnegative and value < 0:
             raise self.fail(prefix + key, f"must be non-negative, got {value:g}")
+        lo, hi = within or (-MAX_MAGNITUDE, MAX_MAGNITUDE)
+        if not lo <= value <= hi:
+            raise self.fail(prefix + key, f"must be within [{lo:g}, {hi:g}], got {value:g}")
         return value
 
     def integer(
-        self, table: dict, key: str, prefix: str = "", default: Any = ..., *, positive: bool = True
+        self,
+        table: dict,
+        key: str,
+        prefix: str = "",
+        default: Any = ...,
+        *,
+        positive: bool = True,
+        maximum: int | None = None,
     ) -> int:
         value = self.get(table, key, prefix, default)
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.fail(prefix + key, f"must be an integer, got {value!r}")
         if positive and value <= 0:
             raise self.fail(prefix + key, f"must be a positive integer, got {value}")
+        if maximum is not None and value > maximum:
+            raise self.fail(prefix + key, f"must be at most {maximum}, got {value}")
         return value
 
     def array(
@@ -206,6 +242,8 @@ class _Reader:
             raise self.fail(prefix + key, f"must have shape {want}, got {list(arr.shape)}")
         if not np.all(np.isfinite(arr)):
             raise self.fail(prefix + key, "must be finite (no nan or inf)")
+        if np.any(np.abs(arr) > MAX_MAGNITUDE):
+            raise self.fail(prefix + key, f"entries must be within ±{MAX_MAGNITUDE:g}")
         return arr
 
 
@@ -271,17 +309,12 @@ def _pose(
 
 def _params(reader: _Reader, data: dict, N: int) -> tuple[dict[str, float], int]:
     table = reader.table(data, "params")
+    reader.check_keys(table, "params.", {*PARAM_RANGES, "candidate", "lookahead_steps"})
     params: dict[str, float] = {}
     for key in table:
         if key in ("candidate", "lookahead_steps"):
             continue
-        params[key] = reader.number(
-            table,
-            key,
-            "params.",
-            positive=key in _POSITIVE_PARAMS,
-            nonnegative=key in _REQUIRED_PARAMS,
-        )
+        params[key] = reader.number(table, key, "params.", within=PARAM_RANGES[key])
     for key in _REQUIRED_PARAMS:
         if key not in params:
             raise reader.fail("params." + key, "missing key")
@@ -291,7 +324,7 @@ def _params(reader: _Reader, data: dict, N: int) -> tuple[dict[str, float], int]
     params["k_p"] = params["k_p_factor"] * N / params["k_po"]
     # steps past the horizon checked by the soft look-ahead rows (planner.decision); 0: none
     params["lookahead_steps"] = reader.integer(
-        table, "lookahead_steps", "params.", default=0, positive=False
+        table, "lookahead_steps", "params.", default=0, positive=False, maximum=MAX_STEPS_LIMIT
     )
     if params["lookahead_steps"] < 0:
         raise reader.fail("params.lookahead_steps", "must be 0 (off) or a positive integer")
@@ -439,8 +472,10 @@ def _robot_agents(reader: _Reader, agents: dict, slave: Robot, dt: float) -> Mas
     if m != slave.task_dim:
         raise reader.fail(pre + "robot", f"task dimension {m} differs from the slave's")
     waypoints = reader.array(agents, "waypoints", pre, shape=(None, m))
-    if len(waypoints) < 2:
-        raise reader.fail(pre + "waypoints", "must list at least two positions")
+    if not 2 <= len(waypoints) <= MAX_WAYPOINTS:
+        raise reader.fail(
+            pre + "waypoints", f"must list 2 to {MAX_WAYPOINTS} positions, got {len(waypoints)}"
+        )
     q_start = reader.array(agents, "q_start", pre, shape=(master.n,))
     if np.any(q_start < master.q_lower) or np.any(q_start > master.q_upper):
         raise reader.fail(pre + "q_start", f"outside the joint limits of {master.name}")
@@ -453,7 +488,7 @@ def _robot_agents(reader: _Reader, agents: dict, slave: Robot, dt: float) -> Mas
         ramp_time=reader.number(agents, "ramp_time", pre, positive=True),
         dwell=reader.number(agents, "dwell", pre, nonnegative=True),
         start_time=reader.number(agents, "start_time", pre, 0.0, nonnegative=True),
-        cycles=reader.integer(agents, "cycles", pre, 1),
+        cycles=reader.integer(agents, "cycles", pre, 1, maximum=MAX_CYCLES),
         dt=dt,
     )
     try:
@@ -528,7 +563,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             agents; the message names the file and key.
     """
     path = Path(name_or_path)
-    if path.suffix != ".toml":
+    if path.is_dir():
+        raise SpecError(f"{path}: is a folder, not a scenario file (.toml)")
+    if path.suffix != ".toml" and not path.is_file():  # a name; a file is read as it is
         path = SCENARIOS_DIR / f"{name_or_path}.toml"
         if not path.exists():
             raise SpecError(
@@ -563,17 +600,20 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         robot = load_robot(_robot_ref(reader, reader.string(data, "robot")))
     except SpecError as exc:
         raise reader.fail("robot", str(exc)) from None
-    dt = reader.number(data, "dt", positive=True)
-    Tc = reader.integer(data, "Tc")
+    dt = reader.number(data, "dt", within=DT_RANGE)
     N = reader.integer(data, "N")
+    if not N_RANGE[0] <= N <= N_RANGE[1]:
+        raise reader.fail("N", f"must be within [{N_RANGE[0]}, {N_RANGE[1]}], got {N}")
+    Tc = reader.integer(data, "Tc")
     if Tc > N:
         raise reader.fail("Tc", f"must not exceed the horizon N = {N} (got {Tc})")
-    max_steps = reader.integer(data, "max_steps")
+    max_steps = reader.integer(data, "max_steps", maximum=MAX_STEPS_LIMIT)
     params, candidate = _params(reader, data, N)
     start_pos, q_start, start_normal, start_sliding = _pose(reader, data, "start", robot)
     goal_pos, q_goal, goal_normal, goal_sliding = _pose(reader, data, "goal", robot)
     noise_table = reader.table(data, "noise", default={})
-    noise = {k: reader.number(noise_table, k, "noise.", nonnegative=True) for k in noise_table}
+    reader.check_keys(noise_table, "noise.", {"sigma"})
+    noise = {k: reader.number(noise_table, k, "noise.", within=(0.0, 1.0)) for k in noise_table}
     noise.setdefault("sigma", 0.0)
     agents = _agents(reader, data, robot, dt)
     return Scenario(

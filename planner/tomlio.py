@@ -17,7 +17,7 @@ def read_toml(path: Path, missing: str) -> dict[str, Any]:
         missing: what to call it when it does not exist ("scenario file", "robot spec").
     """
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8-sig"))  # a BOM is not an error
     except FileNotFoundError:
         raise SpecError(f"{path}: no such {missing}") from None
     except UnicodeDecodeError as exc:

@@ -123,10 +123,10 @@ FILE_CASES = [
         scenario("center = [0.82, -0.18]", "center = [-inf, -0.18]", "agents.ellipsoids[0].center"),
     ),
     Case(
-        "not-positive-definite",  # r⁻² underflows to 0: a degenerate matrix
+        "not-positive-definite",  # r⁻² overflows to inf: a degenerate matrix
         scenario(
             "radii = [0.06, 0.06]",
-            "radii = [1e200, 0.06]",
+            "radii = [1e-200, 0.06]",
             "agents.ellipsoids[0]: agent matrix of body_1 is not positive definite",
         ),
     ),
@@ -134,7 +134,7 @@ FILE_CASES = [
         "zero-agent-radius",
         scenario("radii = [0.06, 0.06]", "radii = [0.0, 0.06]", "agents.ellipsoids[0].radii"),
     ),
-    Case("zero-k_msi", scenario("k_msi = 25.0", "k_msi = 0.0", "params.k_msi: must be positive")),
+    Case("zero-k_msi", scenario("k_msi = 25.0", "k_msi = 0.0", "params.k_msi: must be within")),
     Case("Tc-beyond-horizon", scenario("Tc = 3", "Tc = 17", "Tc: must not exceed the horizon")),
     Case(
         "start-outside-limits",
@@ -158,6 +158,14 @@ FILE_CASES = [
     ),
     Case("missing-robot-spec", scenario('robot = "two_link"', 'robot = "nope/r.toml"', "robot:")),
     Case("zero-link-radius", robot("ellipsoids[1].radii", spec=("[0.17, 0.08]", "[0.0, 0.08]"))),
+    Case(
+        "huge-link-origin",
+        robot("ellipsoids[0].origin", spec=("[-0.16, 0.0, 0.0]", "[1e300, 0.0, 0.0]")),
+    ),
+    Case(
+        "unknown-robot-key",
+        robot("limits.jerk: unknown key", spec=("acceleration = [", "jerk = 1\nacceleration = [")),
+    ),
     Case(
         "nan-acceleration-limit",
         robot("limits.acceleration", spec=("acceleration = [50.0,", "acceleration = [nan,")),
@@ -201,10 +209,44 @@ FILE_CASES = [
         raw("latin1.toml", HRC.replace("worker", "w\xf6rker").encode("latin-1"), "not UTF-8"),
     ),
     Case("binary", raw("binary.toml", b"\x00\xff\x00", "not UTF-8")),
-    Case("folder", raw("folder.toml", None, "cannot read")),
+    Case("folder", raw("folder.toml", None, "is a folder")),
     Case("no-such-file", args("run", "{tmp}/missing.toml", names=("no such scenario file",))),
     Case("unknown-scenario", args("run", "no_such_scenario", names=("unknown scenario",))),
     Case("serve-unknown-scenario", args("serve", "--scenario", "nope", names=("unknown scen",))),
+    Case(
+        "out-unwritable",
+        args(
+            "run",
+            "two_link_hrc",
+            "--out",
+            "/proc/ellipsafe-out",
+            names=("--out", "cannot write there"),
+        ),
+    ),
+    Case(
+        "bench-out-unwritable",
+        args(
+            "bench",
+            "--quick",
+            "--out",
+            "/proc/ellipsafe-out",
+            names=("--out", "cannot write there"),
+        ),
+    ),
+    Case(
+        "sweep-out-unwritable",
+        args(
+            "sweep",
+            "two_link_hrc",
+            "--seeds",
+            "1",
+            "--noise-sigma",
+            "0.01",
+            "--out",
+            "/proc/ellipsafe-out",
+            names=("--out", "cannot write there"),
+        ),
+    ),
 ]
 
 # argparse prints its usage (several lines) before "error: argument ...". app/cli.py needs a
@@ -218,6 +260,34 @@ ARGPARSE_CASES = [
     Case("formulation", args("run", "two_link_hrc", "--formulation", "lp", names=("--formul",))),
     Case("no-scenario", args("run", names=("scenario",))),
     Case("serve-port", args("serve", "--port", "70000", names=("--port",))),
+    Case(
+        "seeds-huge",
+        args(
+            "sweep",
+            "two_link_hrc",
+            "--seeds",
+            "99999999999999999999",
+            "--noise-sigma",
+            "0.01",
+            names=("--seeds", "at most"),
+        ),
+    ),
+    Case(
+        "sigma-huge",
+        args("run", "two_link_hrc", "--noise-sigma", "1e300", names=("--noise-sigma", "at most")),
+    ),
+    Case(
+        "sweep-sigma-huge",
+        args(
+            "sweep",
+            "two_link_hrc",
+            "--seeds",
+            "1",
+            "--noise-sigma",
+            "0.01,2",
+            names=("--noise-sigma", "at most"),
+        ),
+    ),
 ]
 OUT_CASE = Case(
     "out-is-a-file",
@@ -341,3 +411,17 @@ def test_default_run_folder_keeps_runs_with_other_options_apart(
     assert plain_log["noise"] == {"mode": "none", "sigma": 0.0}
     noisy = json.loads((runs / "two_link_hrc_qps_c1_kf_sigma0.01_seed4" / "log.json").read_text())
     assert noisy["noise"]["mode"] == "kf" and noisy["noise"]["seed"] == 4
+
+
+def test_json_outputs_are_strict_json(tmp_path: Path) -> None:
+    """A non-finite number (an SI that overflowed) is written as null, not as the NaN token
+    that JSON parsers refuse; finite values are written unchanged."""
+    import json
+
+    from app.output import dumps, write_json
+
+    doc = {"max_si": float("nan"), "rows": [1.5, float("inf"), {"x": -float("inf")}], "n": 3}
+    assert json.loads(dumps(doc)) == {"max_si": None, "rows": [1.5, None, {"x": None}], "n": 3}
+    assert dumps({"a": [0.1, 2]}) == json.dumps({"a": [0.1, 2]})
+    write_json(tmp_path / "s.json", doc, indent=2)
+    json.loads((tmp_path / "s.json").read_text(), parse_constant=pytest.fail)

@@ -182,6 +182,9 @@ def run_and_check(
             assert np.all(np.isfinite(sim.z)), f"state not finite: {sim.z}"
     assert len(sim.log.steps) == STEPS
     assert len(sim.log.replans) == -(-STEPS // sim.config.Tc)  # a replan every T_c steps
+    # the loop turns a planner exception into a brake: that must not be how it "survives"
+    errors = [r["status"] for r in sim.log.replans if str(r["status"]).startswith("error")]
+    assert not errors, f"{len(errors)} replans raised in the planner, e.g. {errors[0]}"
     for k, rec in enumerate(sim.log.steps):
         where = f"step {k} ({sim.log.replans[k // sim.config.Tc]['status']})"
         for key, value in (("q", rec.q), ("qd", rec.qd), ("qdd", rec.qdd)):

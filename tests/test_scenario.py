@@ -179,12 +179,21 @@ BAD = [
     (HRC, "Tc = 3", "Tc = 0", "Tc: must be a positive integer"),
     (HRC, "dt = 0.01", "dt = nan", "dt: must be finite"),
     (HRC, "dt = 0.01", "dt = inf", "dt: must be finite"),
-    (HRC, "dt = 0.01", "dt = -0.01", "dt: must be positive"),
+    (HRC, "dt = 0.01", "dt = -0.01", "dt: must be within [0.0001, 1]"),
+    (HRC, "dt = 0.01", "dt = 1e300", "dt: must be within [0.0001, 1]"),
+    (HRC, "dt = 0.01", "dt = 1e-300", "dt: must be within [0.0001, 1]"),
+    (HRC, "N = 16", "N = 1", "N: must be within [2, 200], got 1"),
+    (HRC, "N = 16", "N = 100000", "N: must be within [2, 200]"),
+    (HRC, "max_steps = 800", "max_steps = 10000000000", "max_steps: must be at most 1000000"),
     (HRC, "dt = 0.01", "dt = true", "dt: must be a number"),
     (HRC, "max_steps = 800", "max_steps = 0", "max_steps: must be a positive integer"),
     (HRC, 'robot = "two_link"', 'robot = "scara9"', "robot: unknown robot 'scara9'"),
     (HRC, "k_u = 0.0025", "", "params.k_u: missing key"),
-    (HRC, "k_u = 0.0025", "k_u = -1.0", "params.k_u: must be positive"),
+    (HRC, "k_u = 0.0025", "k_u = -1.0", "params.k_u: must be within [1e-06, 100]"),
+    (HRC, "k_dsi = 1.0", "k_dsi = 1e300", "params.k_dsi: must be within [0.001, 10000]"),
+    (HRC, "S_a = 1.0", "S_a = 1e-300", "params.S_a: must be within [0.01, 100]"),
+    (HRC, "k_v = 0.5", "k_v = -5.0", "params.k_v: must be within [0, 1000]"),
+    (HRC, "k_v = 0.5", "k_v = 0.5\nfoo = -1e300", "params.foo: unknown key"),
     (HRC, "k_msi = 25.0", "k_msi = nan", "params.k_msi: must be finite"),
     (HRC, "candidate = 1", "candidate = 3", "params.candidate: must be 1"),
     (HRC, "lookahead_steps = 0", "lookahead_steps = -2", "params.lookahead_steps: must be 0"),
@@ -196,7 +205,9 @@ BAD = [
     (HRC, "q = [0.348", "q = [4.348", "start.q: outside the joint limits"),
     (HRC, "position = [0.4, -0.3]", "position = [0.4, -0.31]", "goal.q: does not reproduce"),
     (HRC, "[goal]  # E\n", "[goal]  # E\nnormal = [1.0, 0.0]\n", "goal.normal: orientation"),
-    (HRC, "sigma = 0.0", "sigma = -0.1", "noise.sigma: must be non-negative"),
+    (HRC, "sigma = 0.0", "sigma = -0.1", "noise.sigma: must be within [0, 1]"),
+    (HRC, "sigma = 0.0", "sigma = 0.0\nmu = 1.0", "noise.mu: unknown key"),
+    (HRC, "center = [0.82, -0.18]", "center = [1e300, -1e300]", "center: entries must be within"),
     (HRC, 'kind = "human"', 'kind = "alien"', 'agents.kind: must be "human" or "robot"'),
     (HRC, 'model = "ellipsoids"', 'model = "blobs"', "agents.model"),
     (HRC, "radii = [0.06, 0.06]", "radii = [0.0, 0.06]", "agents.ellipsoids[0].radii: must be "),
@@ -208,6 +219,7 @@ BAD = [
     (HRC, 'left_hand = ["left_hand"]', 'left_hand = ["left_paw"]', "agents.groups.left_hand"),
     ("itri_hrc", "forearm = 0.26", "forearm = 0.0", "agents.skeleton.forearm: must be positive"),
     ("itri_hrc", "forearm = 0.26", "", "agents.skeleton.forearm: missing key"),
+    ("itri_hrc", "thigh = 0.44", "thigh = 1e300", "agents.skeleton.thigh: must be within"),
     ("itri_hrc", "time = [0.0, 0.4,", "time = [0.0, 0.0,", "agents.keyframes.time: keyframe"),
     ("itri_hrc", "lean = [0.05,", "lean = [nan,", "agents.keyframes.lean: must be finite"),
     ("itri_hrc", "lean = [", "leaning = [", "agents.keyframes.leaning: unknown key"),
@@ -233,6 +245,13 @@ BAD = [
     ("itri_rrc", "waypoints = [[0.9,", "waypoints = [[0.95,", "agents.q_start: does not reproduce"),
     ("itri_rrc", "max_speed = 0.583", "max_speed = 0.0", "agents.max_speed: must be positive"),
     ("itri_rrc", "cycles = 1", "cycles = 0", "agents.cycles: must be a positive integer"),
+    ("itri_rrc", "cycles = 1", "cycles = 1000000000", "agents.cycles: must be at most 1000"),
+    (
+        "itri_rrc",
+        "waypoints = [[0.9, 0.4, 0.15], [0.15, 0.2, 0.1]]",
+        "waypoints = [" + ", ".join(["[0.9, 0.4, 0.15], [0.15, 0.2, 0.1]"] * 51) + "]",
+        "agents.waypoints: must list 2 to 100 positions, got 102",
+    ),
     ("itri_rrc", 'robot = "itri_7dof"  #', 'robot = "two_link"  #', "agents.robot: task dim"),
     (
         "itri_rrc",
@@ -255,3 +274,20 @@ def test_bad_files_name_the_file_and_key(tmp_path, source, old, new, message):
     text = str(info.value)
     assert str(path) in text
     assert message in text
+
+
+def test_a_bom_or_another_suffix_does_not_stop_a_good_file(tmp_path: Path) -> None:
+    """Editors on Windows write a UTF-8 byte-order mark; a copy saved as .txt is still the file
+    named. Both load as the original does; a folder is named as one."""
+    text = (SCENARIOS_DIR / "two_link_hrc.toml").read_text()
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    other = tmp_path / "copy.txt"
+    other.write_text(text)
+    reference = load_scenario("two_link_hrc")
+    for path in (bom, other):
+        scn = load_scenario(path)
+        assert scn.name == reference.name and scn.path == path
+        np.testing.assert_array_equal(scn.q_goal, reference.q_goal)
+    with pytest.raises(SpecError, match="is a folder"):
+        load_scenario(tmp_path)
