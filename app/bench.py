@@ -1083,10 +1083,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m app.bench [--quick] [--out DIR]``."""
-    parser = argparse.ArgumentParser(prog="ellipsafe bench", description=__doc__.splitlines()[0])
-    _add_arguments(parser)
-    return cmd_bench(parser.parse_args(argv))
+    """``python -m app.bench [--quick] [--out DIR]``: the same as ``ellipsafe bench`` (same
+    messages and exit codes)."""
+    from app.cli import main as cli_main
+
+    return cli_main(["bench", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

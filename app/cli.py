@@ -85,12 +85,14 @@ def default_run_folder(
 ) -> Path:
     """runs/<scenario>_<formulation>_c<candidate>, then one part per option off its default.
 
-    So that a run with ``--estimator``, ``--realtime``, ``--lookahead`` or noise does not
-    overwrite the plain run's log: e.g. ``runs/two_link_hrc_qps_c1_kf_sigma0.005_seed3``.
+    So that a run with ``--steps``, ``--estimator``, ``--realtime``, ``--lookahead`` or noise
+    does not overwrite the plain run's log: e.g. ``runs/two_link_hrc_qps_c1_kf_sigma0.005_seed3``.
     """
     from planner.noise import CHANCE_MODES
 
     parts = [name, args.formulation, f"c{candidate}"]
+    if args.steps is not None:
+        parts.append(f"steps{args.steps}")
     if args.estimator != "ca":
         parts.append(args.estimator)
     if args.realtime:

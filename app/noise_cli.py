@@ -38,7 +38,7 @@ def nonnegative_float(text: str) -> float:
 
 
 #: Largest σ accepted (m, or rad on a master's joints): 1e300 overflowed the safety index.
-#: The same as :data:`planner.noise.MAX_SIGMA` (literal for the same reason as NOISE_MODES).
+#: The same as :data:`planner.scenario.MAX_SIGMA` (literal for the same reason as NOISE_MODES).
 MAX_SIGMA = 1.0
 
 

@@ -562,12 +562,14 @@ def sweep_command(args: argparse.Namespace) -> str:
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run the sweep, write the outputs and print the markdown table."""
     from app.output import writable_folder
+    from planner.paths import SCENARIOS_DIR
     from planner.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)  # a bad name fails here, with one line
     out = writable_folder(args.out or Path("runs") / f"sweep_{scenario.name}")
-    path = Path(args.scenario)
-    name = str(path.resolve()) if path.suffix == ".toml" else str(args.scenario)
+    # a shipped scenario by its name (a remote worker has its own copy), any other by its path
+    shipped = Path(args.scenario).suffix != ".toml" and scenario.path.parent == SCENARIOS_DIR
+    name = str(args.scenario) if shipped else str(scenario.path.resolve())
     specs = make_specs(
         name,
         seeds=args.seeds,

@@ -399,7 +399,7 @@ class DecisionMaker:
         )
         g = rows_from_terms(terms, N)
         if self.config.rows == "thesis":
-            c = np.concatenate([terms.g_a.reshape(N, -1), terms.g_b.reshape(N, -1)], axis=1)
+            c = g  # (4.21)/(4.22) linearise the true rows themselves
             grad = np.concatenate(
                 [terms.grad_a.reshape(N, -1, 2 * n), terms.grad_b.reshape(N, -1, 2 * n)], axis=1
             )

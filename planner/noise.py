@@ -64,16 +64,13 @@ import numpy as np
 from planner.agents import JointSpaceEstimator, TaskSpaceEstimator
 from planner.chance import ChanceEstimator
 from planner.kalman import JointSpaceKalmanEstimator, TaskSpaceKalmanEstimator, kalman_for
-from planner.scenario import Scenario
+from planner.scenario import MAX_SIGMA, Scenario
 from planner.simulation import RunOptions, Simulation
 
 MODES: tuple[str, ...] = ("none", "kf", "chance", "kf_chance")
 #: Modes that use chance constraints (candidate 2 forced).
 CHANCE_MODES: tuple[str, ...] = ("chance", "kf_chance")
 DEFAULT_ALPHA = 0.05
-#: Largest σ (m, or rad on a master's joints) a sensor may be given; the browser slider ends
-#: at 0.05, a scenario's [noise] sigma and --noise-sigma at this.
-MAX_SIGMA = 1.0
 
 
 # --------------------------------------------------------------------------------------------

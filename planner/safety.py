@@ -196,7 +196,8 @@ def evaluate(
         dvu += dv[k] * u[k]
     p = robot.mass[:, None] * dvu
     msi = np.square(np.maximum(p, 0.0)) * inv
-    s = p if np.ndim(p_margin) == 0 and p_margin == 0 else p + _flat_pairs(p_margin, batch, nb)
+    no_margin = np.ndim(p_margin) == 0 and p_margin == 0
+    s = p if no_margin else p + _flat_pairs(p_margin, batch, nb, n_e, n_o)  # (6.44)
     msi_bar = s * np.abs(s) * inv
     k_dsi, k_msi = params.k_dsi, params.k_msi
     g_a = k_dsi * inv
@@ -228,12 +229,14 @@ def evaluate(
     )
 
 
-def _flat_pairs(a: np.ndarray | float, batch: tuple[int, ...], nb: int) -> np.ndarray:
-    """A per-pair array broadcast to (..., N_e, N_o) of the batch, as (b, N_e, N_o)."""
+def _flat_pairs(
+    a: np.ndarray | float, batch: tuple[int, ...], nb: int, n_e: int, n_o: int
+) -> np.ndarray:
+    """A per-pair array that broadcasts (numpy's rules) to (*batch, N_e, N_o), as (b, N_e, N_o)."""
     a = np.asarray(a, dtype=float)
-    if a.ndim < 2:
-        return a  # a scalar (or per-agent row) broadcasts against (b, N_e, N_o) as it is
-    return _flat(a, batch, nb, 2)
+    if a.ndim == 0:
+        return a
+    return np.broadcast_to(a, (*batch, n_e, n_o)).reshape(nb, n_e, n_o)
 
 
 def _batch(*shapes: tuple[int, ...]) -> tuple[int, ...]:

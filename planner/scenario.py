@@ -82,6 +82,9 @@ MAX_WAYPOINTS = 100
 #: Largest |value| of any other number in a scenario (m, s, rad, m/s): 1e300 overflowed the
 #: safety index to NaN.
 MAX_MAGNITUDE = 1e4
+#: Largest σ (m, or rad on a master's joints) of a sensor: [noise] sigma, --noise-sigma and
+#: NoisySimulation (the browser slider ends at 0.05); 1e300 overflowed the safety index.
+MAX_SIGMA = 1.0
 
 
 @dataclass(frozen=True)
@@ -563,15 +566,19 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             agents; the message names the file and key.
     """
     path = Path(name_or_path)
-    if path.is_dir():
-        raise SpecError(f"{path}: is a folder, not a scenario file (.toml)")
-    if path.suffix != ".toml" and not path.is_file():  # a name; a file is read as it is
-        path = SCENARIOS_DIR / f"{name_or_path}.toml"
-        if not path.exists():
+    if path.suffix != ".toml":  # a shipped scenario's name first, then a file of that path
+        shipped = SCENARIOS_DIR / f"{name_or_path}.toml"
+        if shipped.exists():
+            path = shipped
+        elif path.is_dir():
+            raise SpecError(f"{path}: is a folder, not a scenario file (.toml)")
+        elif not path.is_file():
             raise SpecError(
                 f"unknown scenario {str(name_or_path)!r}; known scenarios: "
                 f"{', '.join(list_scenarios())}"
             )
+    elif path.is_dir():
+        raise SpecError(f"{path}: is a folder, not a scenario file (.toml)")
     data = read_toml(path, "scenario file")
     reader = _Reader(path)
     reader.check_keys(
@@ -613,7 +620,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     goal_pos, q_goal, goal_normal, goal_sliding = _pose(reader, data, "goal", robot)
     noise_table = reader.table(data, "noise", default={})
     reader.check_keys(noise_table, "noise.", {"sigma"})
-    noise = {k: reader.number(noise_table, k, "noise.", within=(0.0, 1.0)) for k in noise_table}
+    noise = {
+        k: reader.number(noise_table, k, "noise.", within=(0.0, MAX_SIGMA)) for k in noise_table
+    }
     noise.setdefault("sigma", 0.0)
     agents = _agents(reader, data, robot, dt)
     return Scenario(

@@ -403,13 +403,14 @@ def test_default_run_folder_keeps_runs_with_other_options_apart(
     assert main([*plain, "--noise", "chance", "--estimator", "cv", "--realtime"]) == 0
     runs = tmp_path / "runs"
     assert sorted(p.name for p in runs.iterdir()) == [
-        "two_link_hrc_qps_c1",
-        "two_link_hrc_qps_c1_kf_sigma0.01_seed4",
-        "two_link_hrc_qps_c2_cv_rt_chance_sigma0_seed0_alpha0.05",
+        "two_link_hrc_qps_c1_steps3",
+        "two_link_hrc_qps_c1_steps3_kf_sigma0.01_seed4",
+        "two_link_hrc_qps_c2_steps3_cv_rt_chance_sigma0_seed0_alpha0.05",
     ]
-    plain_log = json.loads((runs / "two_link_hrc_qps_c1" / "log.json").read_text())
+    plain_log = json.loads((runs / "two_link_hrc_qps_c1_steps3" / "log.json").read_text())
     assert plain_log["noise"] == {"mode": "none", "sigma": 0.0}
-    noisy = json.loads((runs / "two_link_hrc_qps_c1_kf_sigma0.01_seed4" / "log.json").read_text())
+    kf_run = runs / "two_link_hrc_qps_c1_steps3_kf_sigma0.01_seed4"
+    noisy = json.loads((kf_run / "log.json").read_text())
     assert noisy["noise"]["mode"] == "kf" and noisy["noise"]["seed"] == 4
 
 

@@ -291,3 +291,15 @@ def test_a_bom_or_another_suffix_does_not_stop_a_good_file(tmp_path: Path) -> No
         np.testing.assert_array_equal(scn.q_goal, reference.q_goal)
     with pytest.raises(SpecError, match="is a folder"):
         load_scenario(tmp_path)
+
+
+def test_a_local_folder_of_a_scenarios_name_does_not_hide_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``ellipsafe run itri_hrc --out itri_hrc`` leaves a folder ``itri_hrc``: the next
+    ``ellipsafe run itri_hrc`` still means the shipped scenario."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "itri_hrc").mkdir()
+    (tmp_path / "two_link_hrc").write_text("not a scenario")
+    assert load_scenario("itri_hrc").path == SCENARIOS_DIR / "itri_hrc.toml"
+    assert load_scenario("two_link_hrc").path == SCENARIOS_DIR / "two_link_hrc.toml"

@@ -35,7 +35,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def test_modes_agree() -> None:
     from app.noise_cli import MAX_SIGMA as CLI_MAX_SIGMA
-    from planner.noise import MAX_SIGMA
+    from planner.scenario import MAX_SIGMA
 
     assert NOISE_MODES == MODES
     assert CLI_MAX_SIGMA == MAX_SIGMA
