@@ -245,6 +245,10 @@ SKELETON_JOINTS: tuple[str, ...] = (
 )
 
 
+#: |reference axis projected off the bone| below which the bone counts as along it (0/0).
+PARALLEL_TOL = 1e-6
+
+
 def _normalize(v: np.ndarray) -> np.ndarray:
     """v/‖v‖ along the last axis, complex-step safe (no abs)."""
     return v / np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
@@ -402,6 +406,11 @@ class SkeletonMotion:
         b = np.stack([joints[e.bone[1]] for e in self.ellipsoids], axis=-2)
         e1 = _normalize(b - a)
         ref = self._ref - np.sum(self._ref * e1, axis=-1, keepdims=True) * e1
+        parallel = np.sum(ref * ref, axis=-1, keepdims=True) < PARALLEL_TOL**2
+        if np.any(parallel):  # a bone turned onto its reference axis: any other axis will do
+            alt = np.eye(3)[np.argmin(np.abs(e1), axis=-1)]  # the axis least along the bone
+            alt = alt - np.sum(alt * e1, axis=-1, keepdims=True) * e1
+            ref = np.where(parallel, alt, ref)
         e2 = _normalize(ref)
         e3 = np.cross(e1, e2)
         return centers, np.stack([e1, e2, e3], axis=-1), velocities

@@ -390,3 +390,22 @@ def test_route_pairs_are_consecutive():
         assert np.linalg.norm(x - w, axis=-1).min() < 1e-6
     for a, b in itertools.pairwise(x):
         assert np.linalg.norm(b - a) <= 0.2 * 0.01 * 1.01
+
+
+def test_a_bone_along_its_reference_axis_still_gets_an_orthonormal_frame(scenarios):
+    """A keyframed pose may turn a bone onto the axis its frame is referenced to (the check at
+    load sees only the keyframes): the frame then takes another axis instead of 0/0 = NaN."""
+    import dataclasses
+
+    motion = scenarios["itri_hrc"].agents.motion
+    t = np.linspace(0.0, 2.0, 7)
+    centers, rotations, _ = motion.pose(t)
+    bone_axis = rotations[..., 0]  # e1 of every ellipsoid at every t
+    copy = dataclasses.replace(motion)
+    object.__setattr__(copy, "_ref", bone_axis[3].copy())  # every reference along its bone
+    centers2, rot2, _ = copy.pose(t)
+    np.testing.assert_array_equal(centers2, centers)
+    assert np.all(np.isfinite(rot2))
+    eye = np.broadcast_to(np.eye(3), rot2.shape)
+    np.testing.assert_allclose(np.swapaxes(rot2, -1, -2) @ rot2, eye, atol=1e-12)
+    np.testing.assert_allclose(rot2[..., 0], bone_axis, atol=1e-15)  # e1 is still the bone
