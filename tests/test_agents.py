@@ -1,4 +1,5 @@
-"""Estimation block (4.1)–(4.5): constant-velocity predictions in task and joint space."""
+"""Estimation block (4.1)–(4.5): the constant-velocity (cv, cv2) and constant-acceleration
+(ca) predictions in task and joint space."""
 
 from __future__ import annotations
 
@@ -42,3 +43,32 @@ def test_joint_space_prediction_goes_through_the_map() -> None:
     np.testing.assert_allclose(seen[-1][1][0], qd)
     for l in range(1, N + 1):  # (4.5)
         np.testing.assert_allclose(pred.centers[l - 1, 0], np.array([0.01, 0.98]) + l * dt * qd)
+
+
+def test_ca_is_exact_and_cv2_lag_free_for_a_uniformly_accelerating_agent() -> None:
+    """x(t) = x0 + v0 t + a t²/2 measured every T_c Δt: from the third measurement on, ``ca``
+    predicts the positions and velocities exactly, ``cv2`` has the velocity of now (no lag) and
+    ``cv`` (4.1) the mean velocity of the last interval, a·h/2 behind (h = T_c Δt)."""
+    dt, Tc, N = 0.01, 3, 16
+    h = Tc * dt
+    x0 = np.array([[0.5, 0.1], [0.2, -0.3]])
+    v0 = np.array([[0.3, -0.1], [0.0, 0.2]])
+    a = np.array([[1.5, 0.4], [-2.0, 0.7]])
+    P = np.broadcast_to(np.eye(2) * 4.0, (2, 2, 2))
+
+    def x(t: float | np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)[..., None, None]
+        return x0 + v0 * t + 0.5 * a * t * t
+
+    est = {mode: TaskSpaceEstimator(dt, Tc, mode) for mode in ("ca", "cv2", "cv")}
+    for k in range(4):
+        pred = {mode: e.predict(x(k * h), P, N) for mode, e in est.items()}
+    now = 3 * h
+    ahead = now + dt * np.arange(1, N + 1)
+    np.testing.assert_allclose(pred["ca"].centers, x(ahead), atol=1e-12)
+    np.testing.assert_allclose(pred["ca"].velocities, v0 + a * ahead[:, None, None], atol=1e-12)
+    np.testing.assert_allclose(pred["cv2"].velocities[0], v0 + a * now, atol=1e-12)
+    np.testing.assert_allclose(pred["cv"].velocities[0], v0 + a * (now - h / 2), atol=1e-12)
+    np.testing.assert_allclose(
+        pred["cv2"].centers, x(now) + (v0 + a * now) * (ahead - now)[:, None, None], atol=1e-12
+    )
