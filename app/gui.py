@@ -38,7 +38,10 @@ DEFAULT_SIGMA = 0.005  # the slider's start when the scenario has no [noise] sig
 ALPHA_RANGE = (0.001, 0.5)
 PLOT_PANEL_WIDTH = 400  # px
 CONTROL_PANEL_WIDTH = 340  # px
-REVERT_DELAY_S = 1.0  # a refused number goes back to the value in effect after this pause
+REVERT_DELAY_S = 1.0  # a refused slider value goes back to the value in effect after this pause
+#: A typed number (S_a, k_msi, α) takes effect once it has not changed for this long: browsers
+#: send every keystroke, and "99" must not apply S_a = 9 on the way to being refused.
+SETTLE_S = 0.6
 
 
 class Actions(Protocol):
@@ -107,7 +110,10 @@ class ControlPanel:
         self.actions = actions
         self._sync = threading.local()  # this thread is showing values (set_value)
         self.revert_delay_s = REVERT_DELAY_S
-        self._accepted = self._accepted_of(values)
+        self.settle_s = SETTLE_S
+        self._typed: dict[str, int] = {}  # per typed number: the generation of its last value
+        self._typed_lock = threading.Lock()
+        self._accepted = {**self._accepted_of(values), "speed": 1.0}
         self._build_simulation(scenarios, values)
         self._build_planner(values)
         self._build_sensor(values)
@@ -172,16 +178,14 @@ class ControlPanel:
             }[str(event.target.value)]()
 
         @self._guard
-        def on_speed(_: Any) -> None:
-            self.actions.set_speed(float(self.speed.value))
-
-        @self._guard
         def on_resume(_: Any) -> None:
             self.actions.resume_script()
 
         self.scenario.on_update(on_scenario)
         self.run.on_click(on_run)
-        self.speed.on_update(on_speed)
+        self.speed.on_update(
+            self._guard(self._number("speed", SPEED_RANGE, self.actions.set_speed))
+        )
         self.resume.on_click(on_resume)
 
     def _build_planner(self, values: PanelValues) -> None:
@@ -200,19 +204,17 @@ class ControlPanel:
                 hint="QP (4.37) with every safety row, or QPS with the selected rows (4.6). "
                 "NLP does not run in real time: use `ellipsafe run --formulation nlp`.",
             )
+            # no min/max on typed numbers: the browser would clamp a value on leaving the field
+            # and send the clamp, which would be applied instead of refused
             self.S_a = gui.add_number(
                 "S_a",
                 values.S_a,
-                min=S_A_RANGE[0],
-                max=S_A_RANGE[1],
                 step=0.05,
                 hint=f"acceptable safety index, {S_A_RANGE[0]:g} … {S_A_RANGE[1]:g}",
             )
             self.k_msi = gui.add_number(
                 "k_msi",
                 values.k_msi,
-                min=K_MSI_RANGE[0],
-                max=K_MSI_RANGE[1],
                 step=1.0,
                 hint=f"weight of the MSI (3.15), {K_MSI_RANGE[0]:g} … {K_MSI_RANGE[1]:g}",
             )
@@ -227,9 +229,11 @@ class ControlPanel:
 
         self.candidate.on_update(on_candidate)
         self.formulation.on_update(on_formulation)
-        self.S_a.on_update(self._guard(self._number("S_a", S_A_RANGE, self.actions.set_S_a)))
+        self.S_a.on_update(
+            self._guard(self._number("S_a", S_A_RANGE, self.actions.set_S_a, typed=True))
+        )
         self.k_msi.on_update(
-            self._guard(self._number("k_msi", K_MSI_RANGE, self.actions.set_k_msi))
+            self._guard(self._number("k_msi", K_MSI_RANGE, self.actions.set_k_msi, typed=True))
         )
 
     def _build_sensor(self, values: PanelValues) -> None:
@@ -255,8 +259,6 @@ class ControlPanel:
             self.alpha = gui.add_number(
                 "α",
                 values.alpha,
-                min=ALPHA_RANGE[0],
-                max=ALPHA_RANGE[1],
                 step=0.01,
                 hint=f"risk of the chance constraints (6.5), {ALPHA_RANGE[0]:g} … "
                 f"{ALPHA_RANGE[1]:g}",
@@ -275,7 +277,7 @@ class ControlPanel:
             self._guard(self._number("sigma", SIGMA_RANGE, self.actions.set_noise_sigma))
         )
         self.alpha.on_update(
-            self._guard(self._number("alpha", ALPHA_RANGE, self.actions.set_alpha))
+            self._guard(self._number("alpha", ALPHA_RANGE, self.actions.set_alpha, typed=True))
         )
 
     @staticmethod
@@ -289,25 +291,60 @@ class ControlPanel:
         }
 
     def _number(
-        self, key: str, bounds: tuple[float, float], apply: Callable[[float], None]
+        self,
+        key: str,
+        bounds: tuple[float, float],
+        apply: Callable[[float], None],
+        *,
+        typed: bool = False,
     ) -> Callable[[Any], None]:
+        """The callback of a number control: a value within ``bounds`` is applied, any other
+        (NaN included) refused with a message and the value in effect shown again.
+
+        ``typed`` (a number field): the value is decided on only once it has settled (no newer
+        value for ``settle_s``), so the prefixes a browser sends while a number is typed never
+        take effect. Sliders decide at once (every value they send is one the user chose).
+        """
         handle = getattr(self, key)
+
+        def decide(value: Any) -> None:
+            lo, hi = bounds
+            ok = isinstance(value, int | float) and lo <= float(value) <= hi
+            if ok:
+                apply(float(value))
+                self._accepted[key] = float(value)
+                return
+            kept = self._accepted[key]
+            self.actions.report(
+                f"{key} = {value!r} refused: it must lie within [{lo:g}, {hi:g}]; "
+                f"keeping {kept:g}.",
+                error=True,
+            )
+            if typed:  # the typing has ended: show the value in effect now
+                self.set_value(handle, kept)
+            else:
+                self._revert_later(handle, value, key)
 
         def on_number(_: Any) -> None:
             value = handle.value
-            lo, hi = bounds
-            ok = isinstance(value, int | float) and lo <= float(value) <= hi
-            if not ok:
-                kept = self._accepted[key]
-                self.actions.report(
-                    f"{key} = {value!r} refused: it must lie within [{lo:g}, {hi:g}]; "
-                    f"keeping {kept:g}.",
-                    error=True,
-                )
-                self._revert_later(handle, value, key)
+            if not typed or self.settle_s <= 0:
+                decide(value)
                 return
-            apply(float(value))
-            self._accepted[key] = float(value)
+            with self._typed_lock:
+                generation = self._typed[key] = self._typed.get(key, 0) + 1
+
+            def settled() -> None:
+                with self._typed_lock:
+                    if self._typed.get(key) != generation:
+                        return  # a newer value (or a scenario's) came meanwhile
+                try:
+                    decide(value)
+                except Exception as exc:  # a timer thread: report, never raise
+                    self.actions.report(f"set_{key}: {type(exc).__name__}: {exc}", error=True)
+
+            timer = threading.Timer(self.settle_s, settled)
+            timer.daemon = True
+            timer.start()
 
         on_number.__name__ = f"set_{key}"
         return on_number
@@ -372,4 +409,7 @@ class ControlPanel:
         self.sigma.label = f"σ ({values.sigma_unit})"
         self.set_value(self.sigma, values.sigma)
         self.set_value(self.alpha, values.alpha)
-        self._accepted = self._accepted_of(values)
+        with self._typed_lock:  # a value still being typed does not outlive the scenario
+            for key in self._typed:
+                self._typed[key] += 1
+        self._accepted = {**self._accepted_of(values), "speed": self._accepted["speed"]}

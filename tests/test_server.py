@@ -21,6 +21,7 @@ QUAT_ID = np.array([1.0, 0.0, 0.0, 0.0])
 @pytest.fixture(scope="module")
 def app() -> Iterator[DemoApp]:
     demo = DemoApp("two_link_hrc", host="127.0.0.1", port=0, paced=False)
+    demo.panel.settle_s = 0.0  # typed numbers are decided at once (test_typed_numbers_settle)
     yield demo
     demo.stop()
 
@@ -398,3 +399,32 @@ def test_a_noise_mode_the_dropdown_does_not_offer_is_shown_back(fresh: DemoApp) 
     assert app.sim.mode == "kf" and app.messages[-1].startswith("**Error:**")
     assert "unknown noise handling 'kalman'" in app.messages[-1]
     assert app.panel.noise.value == noise_label("kf")  # the dropdown shows the mode in effect
+
+
+def test_typed_numbers_settle_before_they_take_effect(fresh: DemoApp) -> None:
+    """A browser sends every keystroke: typing "99" into S_a sends 9 and then 99. Only the
+    settled value is decided on, so S_a = 9 never takes effect on the way to the refusal of
+    99 (it did: a refused typo loosened the safety threshold), and the prefix "0" of "0.8" is
+    never refused; a value being typed does not outlive a scenario switch."""
+    app = fresh
+    app.panel.settle_s = 0.3
+    try:
+        app.panel.S_a.value = 9.0
+        app.panel.S_a.value = 99.0
+        assert app.sim.config.safety.S_a == 1.0
+        time.sleep(0.8)
+        assert app.sim.config.safety.S_a == 1.0  # 9 never applied, 99 refused
+        assert "S_a = 99.0 refused" in app.messages[-1] and "keeping 1" in app.messages[-1]
+        assert app.panel.S_a.value == 1.0
+        app.messages.clear()
+        app.panel.S_a.value = 0.0
+        app.panel.S_a.value = 0.8
+        time.sleep(0.8)
+        assert app.sim.config.safety.S_a == 0.8
+        assert not any("refused" in m for m in app.messages)  # "0" was only a prefix
+        app.panel.k_msi.value = 40.0
+        app.panel.scenario.value = "two_link_rrc"
+        time.sleep(0.8)
+        assert app.sim.config.safety.k_msi == app.scenario.params["k_msi"] != 40.0
+    finally:
+        app.panel.settle_s = 0.0

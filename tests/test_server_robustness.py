@@ -41,6 +41,7 @@ TOL = 1e-9
 def app() -> Iterator[DemoApp]:
     demo = DemoApp("two_link_hrc", host="127.0.0.1", port=0, paced=False)
     demo.panel.revert_delay_s = 0.0  # refused numbers go back at once (no typing to wait for)
+    demo.panel.settle_s = 0.0
     yield demo
     demo.stop()
 
