@@ -210,7 +210,8 @@ def _nan_stat(values: list[float], fn: Any) -> float:
 
 
 def aggregate(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One table row per (σ, handling), in first-seen order (errors counted out)."""
+    """One table row per (σ, handling), by σ then by the order of NOISE_MODES (runs with an
+    error counted out of every statistic but counted in the "errors" column)."""
     groups: dict[tuple[float, str], list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault((float(r["sigma"]), str(r["handling"])), []).append(r)

@@ -18,6 +18,7 @@ import pytest
 
 from app.cli import main
 from planner.robot import load_robot
+from planner.scenario import load_scenario
 
 SCENARIOS = ["two_link_hrc", "two_link_rrc", "itri_hrc", "itri_rrc"]
 S_A_TOL = 1e-3
@@ -98,6 +99,13 @@ def test_scenario_reaches_goal_safely(
     out = tmp_path / f"{name}_{formulation}_c{candidate}"
     args = ["run", name, "--formulation", formulation, "--candidate", str(candidate)]
     assert main([*args, "--out", str(out)]) == 0
+    doc = json.loads((out / "log.json").read_text())
+    assert (doc["formulation"], doc["candidate"]) == (formulation, candidate)  # the run asked for
+    assert doc["params"]["S_a"] == load_scenario(name).params["S_a"]  # the file's threshold
+    if formulation == "qp":  # every row of (4.37) in every replan
+        robot, n_agents = load_robot(doc["robot"]), len(doc["agents"]["centers"][0])
+        rows = {r["n_safety_constraints"] for r in doc["replans"]}
+        assert rows == {doc["N"] * 2 * robot.n_ell * n_agents}, rows
     _assert_safe_run_to_goal(out)
 
 

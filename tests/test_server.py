@@ -297,15 +297,35 @@ def test_every_scenario_loads_draws_and_drags(app: DemoApp, name: str) -> None:
     assert app.panel.S_a.value == app.scenario.params["S_a"]
     app.advance(3)
     app.draw()
+    _assert_links_drawn_where_the_robot_is(app)
     group = next(iter(app.agents.groups))
     anchor = app.agents.anchors()[group].position
     m = app.agents.task_dim
+    robot_master = app.agents.kind == "robot"
+    before = app.agents.master_joints() if robot_master else app.agents.current_geometry()[0]
     _drag(app, group, np.array([anchor + 0.02 * np.eye(m)[0]]))
     assert group in app.agents.held
     app.advance(3)
     app.draw()
-    if app.agents.kind == "robot":
+    _assert_links_drawn_where_the_robot_is(app)
+    np.testing.assert_allclose(app.agents.anchors()[group].position, anchor + 0.02 * np.eye(m)[0])
+    if robot_master:  # the master's joints follow its dragged end-effector
         assert app.scene.master_urdf is not None
+        assert np.abs(app.agents.master_joints() - before).max() > 1e-3
+    else:  # the group's ellipsoids moved with its handle, 2 cm along x
+        idx = app.agents.groups[group]
+        shift = app.agents.current_geometry()[0][idx] - before[idx]
+        np.testing.assert_allclose(
+            shift, np.broadcast_to(0.02 * np.eye(m)[0], shift.shape), atol=1e-9
+        )
+
+
+def _assert_links_drawn_where_the_robot_is(app: DemoApp) -> None:
+    """The scene's link-ellipsoid frames sit at the link centres of the last logged state."""
+    rec = app.sim.log.steps[-1]
+    centers = app.sim.robot.link_state(rec.q, rec.qd).center
+    drawn = np.array([node.position for node in app.scene.link_frames])
+    np.testing.assert_allclose(drawn, lift(centers), atol=1e-6)
 
 
 def test_serve_command_line() -> None:

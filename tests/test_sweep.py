@@ -69,10 +69,23 @@ def test_ground_truth_si_matches_the_log() -> None:
 
 
 def test_run_one_reports_a_run_and_never_raises() -> None:
+    """The row's numbers against the same run recomputed here: violating steps and max SI from
+    the ground-truth SI (tested against the log above), RMS jerk from the logged accelerations."""
     spec = {"scenario": "two_link_hrc", "handling": "kf", "sigma": 0.005, "seed": 1, "steps": 9}
     row = run_one(spec)
     assert row["error"] is None and row["n_steps"] == 9 and row["candidate"] == 1
-    assert row["violating_steps"] >= 0 and row["max_abs_jerk"] >= row["rms_jerk"] > 0
+    scenario = load_scenario("two_link_hrc")
+    sim = NoisySimulation(scenario, RunOptions(stop_at_goal=False), mode="kf", sigma=0.005, seed=1)
+    sim.run(9)
+    si = ground_truth_si(sim)
+    S_a = sim.config.safety.S_a
+    assert row["violating_steps"] == int(np.sum(si > S_a + 1e-3)) > 0  # kf's start-up transient
+    assert row["max_si"] == pytest.approx(si.max(), rel=1e-12)
+    jerk = np.diff([s.qdd for s in sim.log.steps], axis=0) / scenario.dt
+    assert row["rms_jerk"] == pytest.approx(np.sqrt(np.mean(jerk**2)), rel=1e-12)
+    assert row["max_abs_jerk"] == pytest.approx(np.abs(jerk).max(), rel=1e-9)
+    fallbacks = sum(r["fallback"] is not None for r in sim.log.replans)
+    assert row["fallbacks"] == fallbacks and row["reached_goal"] is False
     bad = run_one({**spec, "scenario": "no_such_scenario"})
     assert bad["error"] and "no_such_scenario" in bad["error"]
 
