@@ -44,6 +44,25 @@ REVERT_DELAY_S = 1.0  # a refused slider value goes back to the value in effect 
 SETTLE_S = 0.6
 
 
+def number_text(value: float) -> str:
+    """A number as a text field shows it (shortest form that reads back the same)."""
+    return repr(float(value)).removesuffix(".0")
+
+
+def parse_number(value: Any) -> float | None:
+    """A typed number: a float or int, or text that reads as one ("0.8", " 1e-3 "); else None."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int | float):
+        return float(value)
+    if isinstance(value, str):
+        try:
+            return float(value.strip())
+        except ValueError:
+            return None
+    return None
+
+
 class Actions(Protocol):
     """What the panel asks of the app (all thread-safe)."""
 
@@ -204,18 +223,17 @@ class ControlPanel:
                 hint="QP (4.37) with every safety row, or QPS with the selected rows (4.6). "
                 "NLP does not run in real time: use `ellipsafe run --formulation nlp`.",
             )
-            # no min/max on typed numbers: the browser would clamp a value on leaving the field
-            # and send the clamp, which would be applied instead of refused
-            self.S_a = gui.add_number(
+            # typed numbers are text fields, read here: a browser's number field clamps a value
+            # on leaving it (the clamp was applied instead of refused), drops an "e" (1e2 → 12)
+            # and sends nothing for text it cannot read (the field stayed blank)
+            self.S_a = gui.add_text(
                 "S_a",
-                values.S_a,
-                step=0.05,
+                number_text(values.S_a),
                 hint=f"acceptable safety index, {S_A_RANGE[0]:g} … {S_A_RANGE[1]:g}",
             )
-            self.k_msi = gui.add_number(
+            self.k_msi = gui.add_text(
                 "k_msi",
-                values.k_msi,
-                step=1.0,
+                number_text(values.k_msi),
                 hint=f"weight of the MSI (3.15), {K_MSI_RANGE[0]:g} … {K_MSI_RANGE[1]:g}",
             )
 
@@ -256,10 +274,9 @@ class ControlPanel:
                 initial_value=values.sigma,
                 hint="standard deviation of the sensor noise per coordinate (6.1b)",
             )
-            self.alpha = gui.add_number(
+            self.alpha = gui.add_text(
                 "α",
-                values.alpha,
-                step=0.01,
+                number_text(values.alpha),
                 hint=f"risk of the chance constraints (6.5), {ALPHA_RANGE[0]:g} … "
                 f"{ALPHA_RANGE[1]:g}",
             )
@@ -309,19 +326,20 @@ class ControlPanel:
 
         def decide(value: Any) -> None:
             lo, hi = bounds
-            ok = isinstance(value, int | float) and lo <= float(value) <= hi
-            if ok:
-                apply(float(value))
-                self._accepted[key] = float(value)
+            number = parse_number(value)
+            if number is not None and lo <= number <= hi:  # NaN fails both comparisons
+                apply(number)
+                self._accepted[key] = number
                 return
             kept = self._accepted[key]
+            shown = value.strip() if isinstance(value, str) else repr(value)
             self.actions.report(
-                f"{key} = {value!r} refused: it must lie within [{lo:g}, {hi:g}]; "
-                f"keeping {kept:g}.",
+                f"{key} = {shown or '(empty)'} refused: it must be a number within "
+                f"[{lo:g}, {hi:g}]; keeping {kept:g}.",
                 error=True,
             )
             if typed:  # the typing has ended: show the value in effect now
-                self.set_value(handle, kept)
+                self.set_value(handle, number_text(kept))
             else:
                 self._revert_later(handle, value, key)
 
@@ -402,13 +420,13 @@ class ControlPanel:
         self.set_value(self.scenario, values.scenario)
         self.set_value(self.candidate, candidate_label(values.candidate))
         self.set_value(self.formulation, formulation_label(values.formulation))
-        self.set_value(self.S_a, values.S_a)
-        self.set_value(self.k_msi, values.k_msi)
+        self.set_value(self.S_a, number_text(values.S_a))
+        self.set_value(self.k_msi, number_text(values.k_msi))
         self._noise_shown = noise_label(values.noise_mode)
         self.set_value(self.noise, self._noise_shown)
         self.sigma.label = f"σ ({values.sigma_unit})"
         self.set_value(self.sigma, values.sigma)
-        self.set_value(self.alpha, values.alpha)
+        self.set_value(self.alpha, number_text(values.alpha))
         with self._typed_lock:  # a value still being typed does not outlive the scenario
             for key in self._typed:
                 self._typed[key] += 1

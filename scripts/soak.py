@@ -258,10 +258,10 @@ class _Driver:
             panel.formulation.value = str(rng.choice(["QPS", "QP"]))
             self.count("formulation")
         elif k == 2:
-            panel.S_a.value = float(rng.choice([0.8, 1.0, 1.5]))
+            panel.S_a.value = str(rng.choice([0.8, 1.0, 1.5]))
             self.count("S_a")
         elif k == 3:
-            panel.k_msi.value = float(rng.choice([10.0, 25.0, 50.0]))
+            panel.k_msi.value = str(rng.choice([10.0, 25.0, 50.0]))
             self.count("k_msi")
         elif k == 4:
             panel.show_ellipsoids.value = bool(rng.integers(2))

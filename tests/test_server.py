@@ -34,11 +34,11 @@ def fresh(app: DemoApp) -> DemoApp:
         app.panel.scenario.value = "two_link_hrc"
     app.panel.noise.value = noise_label(None)  # exact sensing (before the candidate: chance
     app.panel.sigma.value = DEFAULT_SIGMA  # modes keep candidate 2)
-    app.panel.alpha.value = 0.05
+    app.panel.alpha.value = "0.05"
     app.panel.candidate.value = "1 (3.14)"
     app.panel.formulation.value = "QPS"
-    app.panel.S_a.value = 1.0
-    app.panel.k_msi.value = 25.0
+    app.panel.S_a.value = "1"
+    app.panel.k_msi.value = "25"
     app.reset()
     return app
 
@@ -157,17 +157,17 @@ def test_switching_candidate_or_formulation_changes_the_planner_at_the_next_repl
 
 def test_bad_gui_values_are_refused_with_a_message(fresh: DemoApp) -> None:
     app = fresh
-    app.panel.S_a.value = 50.0
+    app.panel.S_a.value = "50"
     assert app.sim.config.safety.S_a == 1.0
     assert "refused" in app.messages[-1] and "S_a" in app.messages[-1]
     deadline = time.monotonic() + 5
-    while app.panel.S_a.value != 1.0 and time.monotonic() < deadline:
+    while app.panel.S_a.value != "1" and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert app.panel.S_a.value == 1.0  # then the field shows the value in effect again
-    app.panel.k_msi.value = -3.0
+    assert app.panel.S_a.value == "1"  # then the field shows the value in effect again
+    app.panel.k_msi.value = "-3"
     assert app.sim.config.safety.k_msi == 25.0
     assert "refused" in app.panel.message.content
-    app.panel.S_a.value = 0.8  # inside the range: accepted, at the next replan
+    app.panel.S_a.value = "0.8"  # inside the range: accepted, at the next replan
     assert app.sim.config.safety.S_a == 0.8
     app.advance(app.scenario.Tc)
     assert app.sim.decision.config.safety.S_a == 0.8
@@ -294,7 +294,7 @@ def test_every_scenario_loads_draws_and_drags(app: DemoApp, name: str) -> None:
     app.pause()
     app.panel.scenario.value = name
     assert app.scenario.name == name
-    assert app.panel.S_a.value == app.scenario.params["S_a"]
+    assert float(app.panel.S_a.value) == app.scenario.params["S_a"]
     app.advance(3)
     app.draw()
     _assert_links_drawn_where_the_robot_is(app)
@@ -384,9 +384,9 @@ def test_sensor_controls_switch_noise_on_and_off(fresh: DemoApp) -> None:
 
     app.panel.sigma.value = -0.01
     assert app.sim.sigma == 0.01 and "refused" in app.messages[-1]
-    app.panel.alpha.value = 0.9
+    app.panel.alpha.value = "0.9"
     assert app.sim.alpha == 0.05 and "refused" in app.messages[-1]
-    app.panel.alpha.value = 0.1
+    app.panel.alpha.value = "0.1"
     assert app.sim.alpha == 0.1 and "α = 0.1" in status_markdown(app.status())
 
     app.panel.noise.value = noise_label(None)
@@ -429,22 +429,39 @@ def test_typed_numbers_settle_before_they_take_effect(fresh: DemoApp) -> None:
     app = fresh
     app.panel.settle_s = 0.3
     try:
-        app.panel.S_a.value = 9.0
-        app.panel.S_a.value = 99.0
+        app.panel.S_a.value = "9"
+        app.panel.S_a.value = "99"
         assert app.sim.config.safety.S_a == 1.0
         time.sleep(0.8)
         assert app.sim.config.safety.S_a == 1.0  # 9 never applied, 99 refused
-        assert "S_a = 99.0 refused" in app.messages[-1] and "keeping 1" in app.messages[-1]
-        assert app.panel.S_a.value == 1.0
+        assert "S_a = 99 refused" in app.messages[-1] and "keeping 1" in app.messages[-1]
+        assert app.panel.S_a.value == "1"
         app.messages.clear()
-        app.panel.S_a.value = 0.0
-        app.panel.S_a.value = 0.8
+        app.panel.S_a.value = "0"
+        app.panel.S_a.value = "0.8"
         time.sleep(0.8)
         assert app.sim.config.safety.S_a == 0.8
         assert not any("refused" in m for m in app.messages)  # "0" was only a prefix
-        app.panel.k_msi.value = 40.0
+        app.panel.k_msi.value = "40"
         app.panel.scenario.value = "two_link_rrc"
         time.sleep(0.8)
         assert app.sim.config.safety.k_msi == app.scenario.params["k_msi"] != 40.0
     finally:
         app.panel.settle_s = 0.0
+
+
+def test_typed_numbers_are_read_from_the_text_as_typed(fresh: DemoApp) -> None:
+    """The typed numbers are text fields read by the app: scientific notation and spaces read
+    as numbers (a browser's number field turned 1e2 into 12), text that is no number is
+    refused with a message and the field shows the value in effect (it stayed blank)."""
+    app = fresh
+    app.panel.alpha.value = " 1e-2 "
+    assert app.sim.alpha == 0.01
+    app.panel.k_msi.value = "4e1"
+    assert app.sim.config.safety.k_msi == 40.0
+    for text in ("abc", "", "1e9", "nan", "0x10"):
+        app.panel.S_a.value = text
+        assert app.sim.config.safety.S_a == 1.0
+        assert "S_a" in app.messages[-1] and "refused" in app.messages[-1]
+        assert app.panel.S_a.value == "1"  # shown again (settle_s = 0 here)
+    assert "S_a = (empty) refused" in app.messages[-4]

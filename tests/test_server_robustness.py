@@ -53,11 +53,11 @@ def fresh(app: DemoApp) -> DemoApp:
         app.panel.scenario.value = "two_link_hrc"
     app.panel.noise.value = "off (exact sensing)"
     app.panel.sigma.value = 0.005
-    app.panel.alpha.value = 0.05
+    app.panel.alpha.value = "0.05"
     app.panel.candidate.value = "1 (3.14)"
     app.panel.formulation.value = "QPS"
-    app.panel.S_a.value = 1.0
-    app.panel.k_msi.value = 25.0
+    app.panel.S_a.value = "1"
+    app.panel.k_msi.value = "25"
     app.panel.speed.value = 1.0
     app.reset()
     app.errors = 0
@@ -116,7 +116,7 @@ def test_a_nan_number_is_shown_back(fresh: DemoApp) -> None:
     before = options(app)
     app.panel.S_a.value = math.nan
     assert options(app) == before and "refused" in app.messages[-1]
-    assert app.panel.S_a.value == 1.0
+    assert app.panel.S_a.value == "1"
 
 
 def test_a_nan_number_is_refused(fresh: DemoApp) -> None:
