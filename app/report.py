@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from app.output import writable_folder, write_json
+from app.output import write_json
 from planner.scenario import Scenario
 from planner.simulation import RunLog, Simulation, summarize
 
@@ -73,7 +73,8 @@ def log_document(sim: Simulation, *, noise: dict[str, Any] | None = None) -> dic
 
 
 def write_run(out: Path, doc: dict[str, Any]) -> None:
-    """Write log.json and summary.json into ``out`` (created if needed), strict JSON."""
-    writable_folder(out)
+    """Write log.json and summary.json into ``out`` (created if needed; ``run`` checked that it
+    can be written before the run, :func:`app.output.writable_folder`), strict JSON."""
+    out.mkdir(parents=True, exist_ok=True)
     write_json(out / "log.json", doc)
     write_json(out / "summary.json", doc["summary"], indent=2)
