@@ -138,7 +138,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         from app.plots import write_plots
 
         write_plots(doc, out)
-    s = summarize(sim.log, scenario.dt)
+    s = summarize(sim.log, scenario.dt, sim.config.safety.S_a)
     reached = f"goal at step {s['steps_to_goal']}" if s["reached_goal"] else "goal NOT reached"
     print(
         f"{scenario.name} {args.formulation.upper()} c{sim.config.safety.candidate}: {reached}, "

@@ -68,7 +68,7 @@ def log_document(sim: Simulation, *, noise: dict[str, Any] | None = None) -> dic
         "steps": steps,
         "agents": agents,
         "replans": log.replans,
-        "summary": summarize(log, sc.dt),
+        "summary": summarize(log, sc.dt, cfg.safety.S_a),
     }
 
 

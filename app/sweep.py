@@ -148,7 +148,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         sim.run(spec.get("steps") or scenario.max_steps)
         si = ground_truth_si(sim)
         s_a = sim.config.safety.S_a
-        summary = summarize(sim.log, scenario.dt)
+        summary = summarize(sim.log, scenario.dt, sim.config.safety.S_a)
         times = [r["time_s"] for r in sim.log.replans]
         qdd = np.array([st.qdd for st in sim.log.steps])
         jerk = np.diff(qdd, axis=0) / scenario.dt if len(qdd) > 1 else np.zeros((0, 1))

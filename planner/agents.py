@@ -18,6 +18,25 @@ import numpy as np
 
 
 @dataclass(frozen=True)
+class PredictionSet:
+    """The set of agent states a plan is verified against, l = 1..N.
+
+    Attributes:
+        matrices: grown ellipsoids E⁺ (N, N_o, m, m) about the prediction's centres.
+        center_radius: the true centre lies within this distance of the predicted centre,
+            (N, N_o).
+        velocity_radius: the true centre velocity lies within this distance of the predicted
+            velocity, (N, N_o).
+        max_speed: v_max of each agent ellipsoid's centre, (N_o,) (inf if not bounded).
+    """
+
+    matrices: np.ndarray
+    center_radius: np.ndarray
+    velocity_radius: np.ndarray
+    max_speed: np.ndarray
+
+
+@dataclass(frozen=True)
 class AgentPrediction:
     """Predicted agent ellipsoids at the plan steps l = 1..N.
 
@@ -29,6 +48,8 @@ class AgentPrediction:
             planner then keeps d² ≥ k_dsi/S_a to these ellipsoids, (6.31)–(6.33).
         momentum_margin: optional (N, N_o) term Φ⁻¹(1 − α) σ_p/M_j added to p_ji in the momentum
             rows, (6.44): p + M_j·margin ≤ c_msi.
+        set: optional prediction set (:mod:`planner.prediction_set`): the safety rows then use
+            its grown ellipsoids and the worst approach speed over its velocities.
     """
 
     centers: np.ndarray
@@ -36,10 +57,14 @@ class AgentPrediction:
     velocities: np.ndarray
     chance_matrices: np.ndarray | None = None
     momentum_margin: np.ndarray | None = None
+    set: PredictionSet | None = None
 
     @property
     def planning_matrices(self) -> np.ndarray:
-        """The agent matrices the safety rows use: inflated under chance constraints."""
+        """The agent matrices the safety rows use: the prediction set's grown ellipsoids, else
+        inflated under chance constraints, else the predicted ones."""
+        if self.set is not None:
+            return self.set.matrices
         return self.matrices if self.chance_matrices is None else self.chance_matrices
 
 

@@ -16,15 +16,17 @@ One replan (section 4.5):
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from planner.agents import AgentPrediction
+from planner.agents import AgentPrediction, PredictionSet
+from planner.prediction_set import momentum_set_margin
 from planner.qp import PAD_RHS, QPProblem, QPWeights
-from planner.robot import Robot
+from planner.robot import LinkState, Robot
 from planner.safety import SafetyParams, SafetyTerms, evaluate
 
 
@@ -240,11 +242,55 @@ def _normalised_rows(
     return grad * scale[..., None], rhs * scale, relaxable * scale
 
 
-def momentum_margin(robot: Robot, pred: AgentPrediction, N: int) -> np.ndarray | float:
-    """M_j Φ⁻¹(1 − α) σ_p of (6.44) per (k, j, i), or 0 without chance constraints."""
-    if pred.momentum_margin is None:
-        return 0.0
-    return robot.mass[None, :, None] * pred.momentum_margin[:N, None, :]
+def momentum_margin(
+    robot: Robot, pred: AgentPrediction, N: int, state: LinkState | None = None
+) -> np.ndarray | float:
+    """What the momentum rows add to p_ji per (k, j, i): M_j Φ⁻¹(1 − α) σ_p of (6.44) under
+    chance constraints, plus, with a prediction set, M_j times the worst extra approach speed
+    over the set at the links' state (:func:`planner.prediction_set.momentum_set_margin`);
+    0 with neither."""
+    return _margin_and_gradient(robot, pred, N, state, gradients=False)[0]
+
+
+def _margin_and_gradient(
+    robot: Robot,
+    pred: AgentPrediction,
+    N: int,
+    state: LinkState | None,
+    *,
+    gradients: bool,
+) -> tuple[np.ndarray | float, np.ndarray | None]:
+    """:func:`momentum_margin` and, with ``gradients``, its gradient in z (N, N_e, N_o, 2n)
+    (None when it does not depend on z)."""
+    margin: np.ndarray | float = 0.0
+    if pred.momentum_margin is not None:
+        margin = robot.mass[None, :, None] * pred.momentum_margin[:N, None, :]
+    if pred.set is None:
+        return margin, None
+    if state is None:
+        raise ValueError("a prediction set's momentum margin depends on the links' state")
+    sub = _first_steps(pred, N)
+    unit, grad = momentum_set_margin(
+        sub,
+        state.center,
+        state.vel,
+        state.jac if gradients else None,
+        state.dvel_dq if gradients else None,
+    )
+    mass = robot.mass[None, :, None]
+    return margin + mass * unit, None if grad is None else mass[..., None] * grad
+
+
+def _first_steps(pred: AgentPrediction, N: int) -> AgentPrediction:
+    """The prediction (and its set) cut to its first N steps."""
+    if len(pred.centers) == N:
+        return pred
+    s = pred.set
+    assert s is not None
+    cut = PredictionSet(s.matrices[:N], s.center_radius[:N], s.velocity_radius[:N], s.max_speed)
+    return dataclasses.replace(
+        pred, centers=pred.centers[:N], velocities=pred.velocities[:N], set=cut
+    )
 
 
 def rows_from_terms(terms: SafetyTerms, N: int) -> np.ndarray:
@@ -386,7 +432,7 @@ class DecisionMaker:
         """
         n, N, sp = self.robot.n, self.config.N, self.config.safety
         state = self.robot.link_state(z_lin[:, :n], z_lin[:, n:])
-        margin = momentum_margin(self.robot, pred, N)
+        margin, grad_margin = _margin_and_gradient(self.robot, pred, N, state, gradients=True)
         terms = evaluate(
             self.robot,
             state,
@@ -405,6 +451,8 @@ class DecisionMaker:
             )
             return c, grad, np.full_like(c, sp.S_a), g
         c_a, g_a, c_b, g_b = _scaled_rows(terms, sp, margin)
+        if grad_margin is not None:  # the set's margin moves with the links
+            g_b = g_b + grad_margin
         c = np.concatenate([c_a.reshape(N, -1), c_b.reshape(N, -1)], axis=1)
         grad = np.concatenate([g_a.reshape(N, -1, 2 * n), g_b.reshape(N, -1, 2 * n)], axis=1)
         return c, grad, self._scaled_bounds(N, c_a[0].size), g
@@ -416,7 +464,7 @@ class DecisionMaker:
         n, N, sp = self.robot.n, len(z), self.config.safety
         state = self.robot.link_state(z[:, :n], z[:, n:])
         P = pred.planning_matrices[:N]
-        margin = momentum_margin(self.robot, pred, N)
+        margin = momentum_margin(self.robot, pred, N, state)
         t = evaluate(
             self.robot, state, pred.centers[:N], P, pred.velocities[:N], sp, p_margin=margin
         )
@@ -501,7 +549,7 @@ class DecisionMaker:
         state = self.robot.link_state(z[:, :n], z[:, n:])
         terms = evaluate(
             self.robot, state, pred.centers[:N], pred.planning_matrices[:N], pred.velocities[:N],
-            self.config.safety, p_margin=momentum_margin(self.robot, pred, N),
+            self.config.safety, p_margin=momentum_margin(self.robot, pred, N, state),
         )  # fmt: skip
         return rows_from_terms(terms, N)
 

@@ -100,7 +100,7 @@ class NLPDecisionMaker(DecisionMaker):
         state = self.robot.link_state(z[:, :n], z[:, n:])
         t = evaluate(
             self.robot, state, pred.centers, pred.planning_matrices, pred.velocities, cfg.safety,
-            gradients=True, p_margin=momentum_margin(self.robot, pred, N),
+            gradients=True, p_margin=momentum_margin(self.robot, pred, N, state),
         )  # fmt: skip
         g = rows_from_terms(t, N)  # (N, R), g_b with the margin (6.44) in the chance modes
         dg = np.concatenate(

@@ -38,6 +38,7 @@ import numpy as np
 
 from planner.exceptions import SpecError
 from planner.paths import SCENARIOS_DIR
+from planner.prediction_set import PERSON_MAX_ACCELERATION, PERSON_MAX_SPEED, MotionBounds
 from planner.robot import Robot, load_robot
 from planner.tomlio import read_toml
 from planner.world import (
@@ -85,6 +86,10 @@ MAX_MAGNITUDE = 1e4
 #: Largest σ (m, or rad on a master's joints) of a sensor: [noise] sigma, --noise-sigma and
 #: NoisySimulation (the browser slider ends at 0.05); 1e300 overflowed the safety index.
 MAX_SIGMA = 1.0
+#: Declared motion bounds of a person's ellipsoids ([agents] and [[agents.ellipsoids]]) and
+#: their accepted ranges: max_speed (m/s), max_acceleration (m/s²).
+BOUND_KEYS = ("max_speed", "max_acceleration")
+BOUND_RANGES = {"max_speed": (1e-3, 100.0), "max_acceleration": (1e-3, 1e4)}
 
 
 @dataclass(frozen=True)
@@ -110,6 +115,10 @@ class Scenario:
         agents: the agents' true motion.
         noise_sigma: measurement noise standard deviation (m), 0 = none.
         noise: every numeric entry of [noise] (``sigma`` included).
+        agent_bounds: declared bounds on the agents' motion (the prediction set): a person's
+            ``max_speed`` / ``max_acceleration`` of [agents] (per ellipsoid in
+            [[agents.ellipsoids]]; defaults :data:`planner.prediction_set.PERSON_MAX_SPEED`
+            and ``PERSON_MAX_ACCELERATION``), a master robot's own joint limits.
     """
 
     name: str
@@ -133,6 +142,7 @@ class Scenario:
     agents: AgentModel
     noise_sigma: float
     noise: dict[str, float]
+    agent_bounds: MotionBounds
 
 
 def list_scenarios() -> list[str]:
@@ -382,7 +392,9 @@ def _free_ellipsoids(reader: _Reader, agents: dict, m: int) -> FreeEllipsoids:
     radii, axes, paths = [], [], []
     for k, e in enumerate(items):
         pre = f"agents.ellipsoids[{k}]."
-        reader.check_keys(e, pre, {"name", "radii", "angle", "rpy", "center", "keyframes"})
+        reader.check_keys(
+            e, pre, {"name", "radii", "angle", "rpy", "center", "keyframes", *BOUND_KEYS}
+        )
         radii.append(_positive_radii(reader, e, pre, m))
         if m == 2:
             if "rpy" in e:
@@ -428,7 +440,7 @@ def _skeleton(reader: _Reader, agents: dict) -> SkeletonMotion:
     ells = []
     for k, e in enumerate(items):
         pre = f"agents.ellipsoids[{k}]."
-        reader.check_keys(e, pre, {"name", "bone", "at", "radii"})
+        reader.check_keys(e, pre, {"name", "bone", "at", "radii", *BOUND_KEYS})
         bone = reader.get(e, "bone", pre)
         if (
             not isinstance(bone, list)
@@ -516,11 +528,13 @@ def _agents(reader: _Reader, data: dict, robot: Robot, dt: float) -> AgentModel:
         raise reader.fail("agents.kind", f'must be "human" or "robot", got {kind!r}')
     model = reader.string(agents, "model", "agents.")
     if model == "ellipsoids":
-        reader.check_keys(agents, "agents.", {"kind", "model", "ellipsoids", "groups"})
+        reader.check_keys(agents, "agents.", {"kind", "model", "ellipsoids", "groups", *BOUND_KEYS})
         motion: FreeEllipsoids | SkeletonMotion = _free_ellipsoids(reader, agents, robot.task_dim)
     elif model == "skeleton":
         reader.check_keys(
-            agents, "agents.", {"kind", "model", "skeleton", "keyframes", "ellipsoids", "groups"}
+            agents,
+            "agents.",
+            {"kind", "model", "skeleton", "keyframes", "ellipsoids", "groups", *BOUND_KEYS},
         )
         if robot.task_dim != 3:
             raise reader.fail("agents.model", "a skeleton needs a 3-D robot (task_dim = 3)")
@@ -554,6 +568,28 @@ def _check_matrices(
                 f"agents.ellipsoids[{k}]",
                 f"agent matrix of {motion.names[k]} is not positive definite at t = {t:g} s",
             )
+
+
+def _agent_bounds(reader: _Reader, data: dict, agents: AgentModel) -> MotionBounds:
+    """Declared bounds of the prediction set: a master robot's joint limits (q̇ and q̈ of its
+    spec); a person's max_speed / max_acceleration of [agents], overridden per ellipsoid."""
+    if agents.kind == "robot":
+        master = agents.robot  # type: ignore[attr-defined]
+        return MotionBounds(
+            np.array(master.qd_limit, float), np.array(master.acc_limit, float), joint_space=True
+        )
+    table = data["agents"]
+    default = {"max_speed": PERSON_MAX_SPEED, "max_acceleration": PERSON_MAX_ACCELERATION}
+    top = {
+        k: reader.number(table, k, "agents.", default[k], within=BOUND_RANGES[k])
+        for k in BOUND_KEYS
+    }
+    per = {k: np.full(agents.n_agents, top[k]) for k in BOUND_KEYS}
+    for i, e in enumerate(table.get("ellipsoids", [])):
+        for k in BOUND_KEYS:
+            if k in e:
+                per[k][i] = reader.number(e, k, f"agents.ellipsoids[{i}].", within=BOUND_RANGES[k])
+    return MotionBounds(per["max_speed"], per["max_acceleration"])
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -625,6 +661,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     }
     noise.setdefault("sigma", 0.0)
     agents = _agents(reader, data, robot, dt)
+    agent_bounds = _agent_bounds(reader, data, agents)
     return Scenario(
         name=name,
         description=description,
@@ -647,4 +684,5 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         agents=agents,
         noise_sigma=noise["sigma"],
         noise=noise,
+        agent_bounds=agent_bounds,
     )

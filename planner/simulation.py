@@ -16,11 +16,16 @@ from typing import Any
 import numpy as np
 
 from planner.agents import AgentPrediction, JointSpaceEstimator, TaskSpaceEstimator
+from planner.bounds_check import BoundsMonitor
 from planner.decision import DecisionMaker, Goal, PlannerConfig, ReplanResult, rollout
+from planner.prediction_set import JointSpaceSetEstimator, TaskSpaceSetEstimator, inside_set
 from planner.qp import QPWeights
 from planner.safety import SafetyParams, evaluate
 from planner.scenario import Scenario
 
+PREDICTIONS = ("set", "point")
+#: SI above S_a by more than this counts as a violation in the summary (silent or agent-caused)
+VIOLATION_TOL = 1e-3
 GOAL_TOL = 0.01  # m: end-effector within 1 cm of the goal ...
 REST_TOL = 0.01  # rad/s: ... with every joint speed below this ("at rest")
 
@@ -44,6 +49,10 @@ class RunOptions:
     # Control steps past the horizon the soft look-ahead rows check (None: the scenario's
     # params.lookahead_steps; 0: the dissertation's horizon only).
     lookahead: int | None = None
+    # Agent prediction the plans are verified against: "set" (planner.prediction_set: every
+    # motion within the scenario's declared agent bounds) or "point" (one predicted motion,
+    # the dissertation's section 4.2).
+    prediction: str = "set"
 
 
 @dataclass
@@ -62,6 +71,12 @@ class StepRecord:
     matrices: np.ndarray
     velocities: np.ndarray
     measured_centers: np.ndarray | None = None
+    # the replan whose plan brought the robot to this state (index into RunLog.replans; None
+    # before the first) and whether the agents were inside the set that plan assumed (None
+    # with point prediction) and within their declared bounds (ground truth)
+    governing_replan: int | None = None
+    inside_set: bool | None = None
+    within_bounds: bool = True
 
 
 @dataclass
@@ -146,21 +161,31 @@ class Simulation:
         self.measured: np.ndarray | None = None
         self.estimator: Any = self.exact_estimator()
         self.decision.reset()
+        self.monitor = BoundsMonitor(self.scenario)
+        self._plan_prediction: AgentPrediction | None = None
 
     def exact_estimator(self) -> Any:
         """The estimation block for exact sensing: the predictor ``options.estimator`` of the
         agent centres (4.1)–(4.3) or of the master's joints (4.4)–(4.5)."""
-        agents = self.scenario.agents
+        agents, sc = self.scenario.agents, self.scenario
+        if self.options.prediction not in PREDICTIONS:
+            raise ValueError(
+                f"prediction must be one of {PREDICTIONS}, got {self.options.prediction!r}"
+            )
         if agents.kind == "robot":
 
             def through_fk(q_m: np.ndarray, qd_m: np.ndarray) -> tuple[np.ndarray, ...]:
                 centers, matrices = agents.ellipsoids_from_joints(q_m)
                 return centers, matrices, agents.ellipsoid_velocities(q_m, qd_m)
 
-            return JointSpaceEstimator(
-                self.scenario.dt, self.scenario.Tc, through_fk, mode=self.options.estimator
-            )
-        return TaskSpaceEstimator(self.scenario.dt, self.scenario.Tc, self.options.estimator)
+            if self.options.prediction == "set":
+                return JointSpaceSetEstimator(
+                    sc.dt, sc.Tc, sc.agent_bounds, agents.robot, through_fk
+                )
+            return JointSpaceEstimator(sc.dt, sc.Tc, through_fk, mode=self.options.estimator)
+        if self.options.prediction == "set":
+            return TaskSpaceSetEstimator(sc.dt, sc.Tc, sc.agent_bounds)
+        return TaskSpaceEstimator(sc.dt, sc.Tc, self.options.estimator)
 
     def set_options(self, options: RunOptions) -> None:
         """Switch formulation / candidate / S_a / k_msi; takes effect at the next replan."""
@@ -189,6 +214,9 @@ class Simulation:
         if self.sensor is not None:
             centers = self.sensor(self.step_index, snapshot)
         self.measured = centers
+        if isinstance(self.estimator, TaskSpaceSetEstimator):  # a tracker's bone frames too
+            rotations = agents.rotations(self.step_index)
+            return self.estimator.predict(centers, snapshot.matrices, N, rotations)
         return self.estimator.predict(centers, snapshot.matrices, N)
 
     def _replan(self, snapshot: Any) -> None:
@@ -198,6 +226,7 @@ class Simulation:
         except Exception as exc:  # the loop never dies: brake and record why
             result = self._emergency(exc)
         self.plan, self.plan_offset = result, 0
+        self._plan_prediction = self.prediction
         self.log.replans.append(
             {
                 "step": self.step_index,
@@ -250,6 +279,8 @@ class Simulation:
     def step(self) -> StepRecord:
         """Advance one control step Δt (replanning first when a measurement arrives)."""
         snapshot = self.scenario.agents.snapshot(self.step_index)
+        governing, inside = self._governing(snapshot)
+        within = self.monitor.observe(self.step_index, snapshot)
         if self.plan is None or self.step_index % self.config.Tc == 0:
             self._replan(snapshot)
         assert self.plan is not None
@@ -274,6 +305,9 @@ class Simulation:
             matrices=snapshot.matrices.copy(),
             velocities=snapshot.velocities.copy(),
             measured_centers=None if self.measured is None else np.array(self.measured),
+            governing_replan=governing,
+            inside_set=inside,
+            within_bounds=within,
         )
         self.log.steps.append(rec)
         if self.log.steps_to_goal is None and self.at_goal(self.z):
@@ -282,6 +316,29 @@ class Simulation:
         self.u_prev = u
         self.step_index += 1
         return rec
+
+    def _governing(self, snapshot: Any) -> tuple[int | None, bool | None]:
+        """The replan whose plan brought the robot here, and whether the agents are inside the
+        set that plan assumed (None without a set)."""
+        if self.plan is None or not self.log.replans:
+            return None, None
+        index = len(self.log.replans) - 1
+        pred = self._plan_prediction
+        if pred is None or pred.set is None or not 1 <= self.plan_offset <= len(pred.centers):
+            return index, None
+        try:
+            rotations = self.scenario.agents.rotations(self.step_index)
+        except AttributeError:  # a model without axes: the containment uses eigenvectors
+            rotations = None
+        ok = inside_set(
+            pred,
+            self.plan_offset,
+            snapshot.centers,
+            snapshot.matrices,
+            snapshot.velocities,
+            rotations,
+        )
+        return index, bool(np.all(ok))
 
     def at_goal(self, z: np.ndarray) -> bool:
         n = self.robot.n
@@ -305,7 +362,34 @@ class Simulation:
         return self.log
 
 
-def summarize(log: RunLog, dt: float) -> dict[str, Any]:
+def violation_counts(log: RunLog, S_a: float) -> dict[str, int]:
+    """Steps with SI > S_a + VIOLATION_TOL on ground truth, by who caused them.
+
+    *Silent* (a defect): the plan that brought the robot there was verified (no fallback) and
+    the agents were inside the set it assumed (with point prediction: within their declared
+    bounds). *Agent-caused*: the governing replan fell back (brake, evade, kept plan), or an
+    agent left its set or its declared bounds.
+    """
+    silent = agent = outside = 0
+    for s in log.steps:
+        inside = s.within_bounds if s.inside_set is None else s.inside_set and s.within_bounds
+        outside += not inside
+        if s.si <= S_a + VIOLATION_TOL:
+            continue
+        g = s.governing_replan
+        verified = g is not None and log.replans[g]["fallback"] is None
+        if verified and inside:
+            silent += 1
+        else:
+            agent += 1
+    return {
+        "silent_violations": silent,
+        "agent_caused_violations": agent,
+        "steps_outside_bounds": outside,
+    }
+
+
+def summarize(log: RunLog, dt: float, S_a: float) -> dict[str, Any]:
     """The ``summary`` object of log.json."""
     qdd = np.array([s.qdd for s in log.steps])
     jerk = np.diff(qdd, axis=0) / dt if len(qdd) > 1 else np.zeros((0,))
@@ -318,6 +402,7 @@ def summarize(log: RunLog, dt: float) -> dict[str, Any]:
         "replan_time_median_s": float(np.median(times)),
         "replan_time_p99_s": float(np.percentile(times, 99)),
         "fallbacks": int(sum(r["fallback"] is not None for r in log.replans)),
+        **violation_counts(log, S_a),
         "n_steps": len(log.steps),
         "n_replans": len(log.replans),
     }

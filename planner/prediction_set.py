@@ -1,0 +1,420 @@
+"""Prediction sets: every motion an agent can make, given its last measurements and declared
+bounds on its motion (an extension of section 4.2; derivations in docs/prediction_set.md).
+
+The dissertation plans against one predicted motion (4.1)–(4.5). Here each agent ellipsoid i and
+horizon step l (t_l = l Δt after the measurement) gets a set that contains the agent whatever it
+does within its declared bounds, every point of it with |ẋ| ≤ v_max,i and |ẍ| ≤ a_max,i:
+
+* position: the grown ellipsoid E⁺_il ⊇ E_i(t_l), a bounding ellipsoid of the Minkowski sum of the
+  nominal ellipsoid (every point extrapolated at its estimated velocity) and a ball of radius
+  r_il = e_v t_l + a_max t_l²/2, e_v = a_max h/2 the error of the backward-difference velocity
+  over h = T_c Δt (:func:`velocity_error_bound`); or E_i(0) ⊕ ball(v_max t_l) where that is
+  smaller (:func:`minkowski_ball`);
+* centre: ‖x_oi(t_l) − x̂_oi(l)‖ ≤ r_il (``center_radius``);
+* velocity: ‖ẋ_oi(t_l) − v̂_i‖ ≤ e_v + a_max t_l and ‖ẋ_oi‖ ≤ v_max (``velocity_radius``).
+
+A master robot is bounded by its own joint limits: every joint within a box around the
+constant-velocity prediction (4.5) that grows with acc_limit, mapped to each ellipsoid by the
+configuration-independent lever arms of the chain (:func:`lever_arms`).
+
+The safety rows then use E⁺ for the DSI and the worst approach speed over the velocity ball for
+the MSI (:func:`momentum_set_margin`), so the verification checks the worst case over the set.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.agents import AgentPrediction, PredictionSet, velocity_estimate
+
+#: Declared motion bounds of a person (every point of every body ellipsoid), used where the
+#: scenario declares none. Speeds: ISO 13855 (the hand/arm approach speed K = 2000 mm/s, which
+#: ISO/TS 15066 takes over for speed and separation monitoring); the body's 1600 mm/s (walking)
+#: is lower, so one bound serves every ellipsoid. Acceleration: see docs/prediction_set.md.
+PERSON_MAX_SPEED = 2.0  # m/s
+PERSON_MAX_ACCELERATION = 10.0  # m/s²
+
+
+@dataclass(frozen=True)
+class MotionBounds:
+    """Declared bounds on every point of each agent ellipsoid (task space), or on each joint of
+    a master robot (joint space).
+
+    Attributes:
+        max_speed: v_max per agent ellipsoid (m/s) or per master joint (rad/s), (K,).
+        max_acceleration: a_max per agent ellipsoid (m/s²) or per master joint (rad/s²), (K,).
+        joint_space: the bounds are a master robot's joint limits.
+    """
+
+    max_speed: np.ndarray
+    max_acceleration: np.ndarray
+    joint_space: bool = False
+
+
+def velocity_error_bound(a_max: np.ndarray, h: float) -> np.ndarray:
+    """e_v = a_max h/2: |(x(0) − x(−h))/h − ẋ(0)| for any motion with |ẍ| ≤ a_max (the mean
+    velocity over the last interval lags by at most the acceleration times half of it)."""
+    return 0.5 * np.asarray(a_max, dtype=float) * h
+
+
+def minkowski_ball(P: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Matrix of the minimum-trace ellipsoid containing E(P) ⊕ ball(r), (..., m, m).
+
+    E(P) = {x | xᵀPx ≤ 1} has shape matrix S = P⁻¹; the family (1 + 1/β) S + (1 + β) r² I
+    contains the sum for every β > 0 and β = √(tr S/(m r²)) minimises its trace (exact for a
+    sphere: radius λ + r). r = 0 gives P back.
+    """
+    P = np.asarray(P, dtype=float)
+    r = np.asarray(radius, dtype=float)[..., None, None]
+    m = P.shape[-1]
+    S = np.linalg.inv(P)
+    grow = r > 0
+    beta = np.sqrt(
+        np.trace(S, axis1=-2, axis2=-1)[..., None, None] / (m * np.where(grow, r, 1) ** 2)
+    )
+    beta = np.where(grow, beta, 1.0)
+    shape = np.where(grow, (1 + 1 / beta) * S + (1 + beta) * r**2 * np.eye(m), S)
+    out = np.linalg.inv(shape)
+    return 0.5 * (out + np.swapaxes(out, -1, -2))
+
+
+def minkowski_ellipsoid(P: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Matrix of the minimum-trace ellipsoid containing E(P) ⊕ {e | eᵀC⁻¹e ≤ 1}, C ⪰ 0 a shape
+    matrix (..., m, m): (1 + 1/β) P⁻¹ + (1 + β) C with β = √(tr P⁻¹ / tr C)."""
+    S = np.linalg.inv(np.asarray(P, dtype=float))
+    C = np.asarray(C, dtype=float)
+    tr_c = np.trace(C, axis1=-2, axis2=-1)[..., None, None]
+    some = tr_c > 0
+    beta = np.sqrt(np.trace(S, axis1=-2, axis2=-1)[..., None, None] / np.where(some, tr_c, 1))
+    shape = np.where(some, (1 + 1 / beta) * S + (1 + beta) * C, S)
+    out = np.linalg.inv(shape)
+    return 0.5 * (out + np.swapaxes(out, -1, -2))
+
+
+def _shape_trace(P: np.ndarray) -> np.ndarray:
+    return np.trace(np.linalg.inv(P), axis1=-2, axis2=-1)
+
+
+def task_space_set(
+    history: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    bounds: MotionBounds,
+    dt: float,
+    Tc: int,
+    N: int,
+    growth: str = "next_measurement",
+) -> tuple[AgentPrediction, PredictionSet]:
+    """The nominal prediction and its set from the last two measurements of every ellipsoid.
+
+    Args:
+        history: (centres (N_o, m), matrices (N_o, m, m), axes (N_o, m, m) or None), oldest
+            first, h = T_c Δt apart; the axes identify the ellipsoid's material frame (a
+            skeleton tracker's bone frames), which lets every point be extrapolated.
+        bounds: v_max and a_max per ellipsoid.
+        dt, Tc, N: control period, sensor period (steps) and horizon.
+
+    Returns:
+        The nominal prediction (every point at its estimated velocity) and the set.
+    """
+    h = Tc * dt
+    c0, P0, R0 = history[-1]
+    n_o, m = c0.shape
+    v_max = np.broadcast_to(np.asarray(bounds.max_speed, dtype=float), (n_o,))
+    a_max = np.broadcast_to(np.asarray(bounds.max_acceleration, dtype=float), (n_o,))
+    t = dt * np.arange(1, N + 1, dtype=float)[:, None]  # (N, 1)
+    t_grow = h if growth == "next_measurement" else np.inf
+    tg = np.minimum(t, t_grow)  # the uncertainty grows until t_grow, then moves along
+    S0 = np.linalg.inv(P0)
+    if len(history) >= 2:
+        c1, _, R1 = history[-2]
+        v_hat = velocity_estimate([c1, c0], h, 1)  # (4.1): the centre's mean velocity
+        e_v = np.broadcast_to(velocity_error_bound(a_max, h), (n_o,))
+        eye = np.eye(m)
+        if R0 is not None and R1 is not None:
+            # point x at time 0 was at c1 + R1 R0ᵀ (x − c0): its velocity estimate is affine,
+            # v̂(x) = v̂_c + (I − R1 R0ᵀ)(x − c0)/h, so the extrapolated ellipsoid is the image
+            # of E(0) under A_l = I + (t_l/h)(I − R1 R0ᵀ)
+            spin = (eye - R1 @ np.swapaxes(R0, -1, -2)) / h  # (N_o, m, m)
+        else:
+            spin = np.zeros((n_o, m, m))
+        A = eye + t[:, :, None, None] * spin[None]  # (N, N_o, m, m)
+        S_nom = A @ S0[None] @ np.swapaxes(A, -1, -2)
+        P_nom = np.linalg.inv(S_nom)
+        radius = e_v[None] * tg + 0.5 * a_max[None] * tg * tg
+    else:  # one measurement: the velocity is only known to be at most v_max
+        v_hat = np.zeros((n_o, m))
+        e_v = v_max.copy()
+        P_nom = np.broadcast_to(P0, (N, n_o, m, m))
+        radius = v_max[None] * tg
+    centers = c0[None] + t[:, :, None] * v_hat[None]
+    grown = minkowski_ball(P_nom, radius)
+    # every point also stays within v_max t of where it is now: E(0) ⊕ ball(v_max t)
+    still = minkowski_ball(np.broadcast_to(P0, (N, n_o, m, m)), v_max[None] * t)
+    use_still = (_shape_trace(still) < _shape_trace(grown)) & (t <= t_grow)
+    matrices = np.where(use_still[..., None, None], still, grown)
+    centers = np.where(use_still[..., None], c0[None], centers)
+    center_radius = np.where(use_still, v_max[None] * t, radius)
+    velocity_radius = np.minimum(
+        e_v[None] + a_max[None] * tg, v_max[None] + np.linalg.norm(v_hat, axis=-1)
+    )
+    nominal = AgentPrediction(
+        centers=centers,
+        matrices=np.ascontiguousarray(np.broadcast_to(P_nom, (N, n_o, m, m))),
+        velocities=np.broadcast_to(v_hat, (N, n_o, m)).copy(),
+    )
+    pset = PredictionSet(
+        matrices=matrices,
+        center_radius=center_radius,
+        velocity_radius=velocity_radius,
+        max_speed=v_max.copy(),
+    )
+    return nominal, pset
+
+
+# --------------------------------------------------------------------------------------------
+# A master robot: joint-space bounds through the chain's lever arms
+# --------------------------------------------------------------------------------------------
+
+
+def lever_arms(robot: object) -> tuple[np.ndarray, np.ndarray]:
+    """Configuration-independent bounds of the distance from each joint's origin to each
+    ellipsoid's centre, and to any point of it, (n, N_e) each (0 where the joint does not move
+    the ellipsoid).
+
+    The distance between a joint's origin and its parent's is the length of the fixed offset
+    between them, whatever the joint angles; so ‖c_e − o_j‖ ≤ Σ of those lengths along the chain
+    from j to the link's joint a, plus ‖c_e − o_a‖ (fixed). A rotation δ of joint j moves a
+    point at distance ≤ R from its origin by ≤ R |δ|.
+    """
+    chain = robot.chain  # type: ignore[attr-defined]
+    n, n_e = chain.n, robot.n_ell  # type: ignore[attr-defined]
+    state = robot.link_state(np.zeros(n), np.zeros(n))  # type: ignore[attr-defined]
+    m = state.center.shape[-1]
+    offset_len = np.linalg.norm(chain.joint_offset[:, :3, 3], axis=-1)
+    centre = np.zeros((n, n_e))
+    ell_joint = chain.link_joint[robot.ell_link]  # type: ignore[attr-defined]
+    for e in range(n_e):  # a handful of ellipsoids and joints, once per robot
+        a = int(ell_joint[e])
+        if a < 0:
+            continue
+        reach = float(np.linalg.norm(state.center[e] - state.o[a, :m]))
+        j = a
+        while j >= 0:
+            centre[j, e] = reach
+            reach += offset_len[j]
+            j = int(chain.joint_parent[j])
+    point = np.where(centre > 0, centre + robot.ell_radii.max(axis=1)[None], 0.0)  # type: ignore[attr-defined]
+    moves = chain.moves[robot.ell_link].T  # type: ignore[attr-defined]
+    return centre * moves, point * moves
+
+
+def joint_space_set(
+    history: list[np.ndarray],
+    bounds: MotionBounds,
+    arms: tuple[np.ndarray, np.ndarray],
+    ellipsoids: object,
+    dt: float,
+    Tc: int,
+    N: int,
+    growth: str = "next_measurement",
+) -> tuple[AgentPrediction, PredictionSet]:
+    """The constant-velocity prediction (4.4)–(4.5) of a master robot and its set.
+
+    Every joint lies within δq_l = e t_l + a t_l²/2 of q̂(l) (e = a h/2,
+    :func:`velocity_error_bound`),
+    its speed within δq̇_l = e + a t_l of the estimate, both also bounded through
+    |q̇| ≤ q̇_max. A point of ellipsoid e then lies within Σ_j R_je δq_j of its predicted place,
+    and the centre velocity J(q) q̇ within Σ_j R_jc δq̇_j + Σ_j |q̂̇_j| (R_jc Σ_i δq_i +
+    Σ_i R_ic δq_i) of J(q̂) q̂̇ (each Jacobian column z_j × (c − o_j) turns with the joints
+    before j and changes with those after it).
+    """
+    h = Tc * dt
+    q0 = history[-1]
+    qd_max = np.asarray(bounds.max_speed, dtype=float)
+    acc = np.asarray(bounds.max_acceleration, dtype=float)
+    t = dt * np.arange(1, N + 1, dtype=float)[:, None]
+    if len(history) >= 2:
+        qd_hat = velocity_estimate(history[-2:], h, 1)
+        e = velocity_error_bound(acc, h)
+    else:
+        qd_hat = np.zeros_like(q0)
+        e = qd_max.copy()
+    cap = qd_max + np.abs(qd_hat)
+    tg = np.minimum(t, h if growth == "next_measurement" else np.inf)
+    dq = np.minimum(e * tg + 0.5 * acc * tg * tg, cap * tg)  # (N, n)
+    dqd = np.minimum(e + acc * tg, cap)
+    qs = q0[None] + t * qd_hat[None]
+    centers, matrices, vel = ellipsoids(qs, np.broadcast_to(qd_hat, qs.shape))  # type: ignore[operator]
+    r_c, r_p = arms
+    radius = dq @ r_p  # (N, N_e)
+    vel_radius = (
+        dqd @ r_c
+        + (np.abs(qd_hat) @ r_c) * dq.sum(axis=1, keepdims=True)
+        + np.abs(qd_hat).sum() * (dq @ r_c)
+    )
+    nominal = AgentPrediction(centers=centers, matrices=matrices, velocities=vel)
+    pset = PredictionSet(
+        matrices=minkowski_ball(matrices, radius),
+        center_radius=dq @ r_c,
+        velocity_radius=vel_radius,
+        max_speed=np.full(centers.shape[1], np.inf),
+    )
+    return nominal, pset
+
+
+# --------------------------------------------------------------------------------------------
+# Estimators
+# --------------------------------------------------------------------------------------------
+
+
+def with_set(pred: AgentPrediction, pset: PredictionSet) -> AgentPrediction:
+    """``pred`` planned against ``pset``: its grown ellipsoids and its approach margin."""
+    from dataclasses import replace
+
+    return replace(pred, set=pset)
+
+
+class TaskSpaceSetEstimator:
+    """Prediction sets of agent ellipsoids from exact measurements of their poses.
+
+    Args:
+        dt, Tc: control period and sensor period (steps).
+        bounds: declared bounds per ellipsoid.
+    """
+
+    def __init__(self, dt: float, Tc: int, bounds: MotionBounds) -> None:
+        self.dt, self.Tc, self.bounds = dt, Tc, bounds
+        self._history: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
+
+    def reset(self) -> None:
+        self._history = []
+
+    def predict(
+        self,
+        centers: np.ndarray,
+        matrices: np.ndarray,
+        N: int,
+        rotations: np.ndarray | None = None,
+    ) -> AgentPrediction:
+        """Take this replan's measurement (centres, matrices and, if known, axes)."""
+        centers = np.asarray(centers, dtype=float)
+        if self._history and self._history[-1][0].shape != centers.shape:
+            self._history = []
+        rot = None if rotations is None else np.asarray(rotations, dtype=float)
+        self._history = [*self._history[-1:], (centers.copy(), np.asarray(matrices, float), rot)]
+        nominal, pset = task_space_set(self._history, self.bounds, self.dt, self.Tc, N)
+        return with_set(nominal, pset)
+
+
+class JointSpaceSetEstimator:
+    """Prediction sets of a master robot from exact measurements of its joints."""
+
+    def __init__(
+        self, dt: float, Tc: int, bounds: MotionBounds, robot: object, ellipsoids: object
+    ) -> None:
+        self.dt, self.Tc, self.bounds, self.ellipsoids = dt, Tc, bounds, ellipsoids
+        self.arms = lever_arms(robot)
+        self._history: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self._history = []
+
+    def predict(self, q_m: np.ndarray, N: int) -> AgentPrediction:
+        self._history = [*self._history[-1:], np.asarray(q_m, dtype=float).copy()]
+        nominal, pset = joint_space_set(
+            self._history, self.bounds, self.arms, self.ellipsoids, self.dt, self.Tc, N
+        )
+        return with_set(nominal, pset)
+
+
+# --------------------------------------------------------------------------------------------
+# The momentum rows against the set, and the ground-truth check
+# --------------------------------------------------------------------------------------------
+
+
+def momentum_set_margin(
+    pred: AgentPrediction,
+    link_center: np.ndarray,
+    link_vel: np.ndarray,
+    link_jac: np.ndarray | None = None,
+    link_dvel_dq: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Worst-case excess of p_ji/M_j over the set (3.11), per (k, j, i), and its gradient.
+
+    p/M = (ẋ_c − ẋ_o)ᵀu with u = (x_o − x_c)/‖x_o − x_c‖. Over ‖ẋ_o − v̂‖ ≤ ρ the worst is
+    (ẋ_c − v̂)ᵀu + ρ; over centres within r of x̂_o, ‖u − û‖ ≤ 2r/D̂ (D̂ = ‖x̂_o − x_c‖), so
+
+        p/M ≤ (ẋ_c − v̂)ᵀû + ρ + ‖ẋ_c − v̂‖ κ,   κ = min(2r/D̂, 2).
+
+    Returns ρ + ‖w‖κ (w = ẋ_c − v̂), (N, N_e, N_o), and with the link Jacobians J_c (N, N_e, m,
+    n) and ∂ẋ_c/∂q its gradient with respect to z = (q, q̇), (N, N_e, N_o, 2n).
+    """
+    pset = pred.set
+    assert pset is not None
+    rho = pset.velocity_radius[:, None, :]  # (N, 1, N_o)
+    rel = pred.centers[:, None, :, :] - link_center[:, :, None, :]  # (N, N_e, N_o, m)
+    D = np.linalg.norm(rel, axis=-1)
+    w = link_vel[:, :, None, :] - pred.velocities[:, None, :, :]
+    wn = np.linalg.norm(w, axis=-1)
+    r = pset.center_radius[:, None, :]
+    ratio = 2.0 * r / np.maximum(D, 1e-12)
+    capped = ratio >= 2.0
+    kappa = np.minimum(ratio, 2.0)
+    margin = rho + wn * kappa
+    if link_jac is None:
+        return margin, None
+    assert link_dvel_dq is not None
+    what = w / np.maximum(wn, 1e-12)[..., None]  # ∂‖w‖/∂ẋ_c
+    u = rel / np.maximum(D, 1e-12)[..., None]
+    # ∂‖w‖/∂q = ŵᵀ ∂ẋ_c/∂q, ∂‖w‖/∂q̇ = ŵᵀ J_c; ∂κ/∂q = (2r/D²) ûᵀ J_c (∂D/∂x_c = −û)
+    d_wn_q = np.einsum("kjim,kjmn->kjin", what, link_dvel_dq)
+    d_wn_qd = np.einsum("kjim,kjmn->kjin", what, link_jac)
+    d_kappa_q = np.where(capped, 0.0, 2.0 * r / np.maximum(D, 1e-12) ** 2)[..., None] * np.einsum(
+        "kjim,kjmn->kjin", u, link_jac
+    )
+    grad = np.concatenate(
+        [kappa[..., None] * d_wn_q + wn[..., None] * d_kappa_q, kappa[..., None] * d_wn_qd],
+        axis=-1,
+    )
+    return margin, grad
+
+
+#: Directions on which the containment of a true ellipsoid in its grown set is checked: the
+#: axis end points and the diagonals of the ellipsoid's own frame.
+def _unit_directions(m: int) -> np.ndarray:
+    axes = np.eye(m)
+    diag = np.array(np.meshgrid(*[[-1.0, 1.0]] * m)).reshape(m, -1).T / np.sqrt(m)
+    return np.concatenate([axes, -axes, diag])
+
+
+def inside_set(
+    pred: AgentPrediction,
+    l: int,
+    centers: np.ndarray,
+    matrices: np.ndarray,
+    velocities: np.ndarray,
+    rotations: np.ndarray | None = None,
+    tol: float = 1e-6,
+) -> np.ndarray:
+    """Whether each true agent ellipsoid (centre, matrix, centre velocity) lies in the set of
+    step l (1-based) of ``pred``, (N_o,) bools: centre within center_radius, velocity within
+    velocity_radius, and the ellipsoid's axis end points and diagonals inside E⁺."""
+    pset = pred.set
+    assert pset is not None
+    k = l - 1
+    c_ok = np.linalg.norm(centers - pred.centers[k], axis=-1) <= pset.center_radius[k] + tol
+    v_ok = np.linalg.norm(velocities - pred.velocities[k], axis=-1) <= pset.velocity_radius[k] + tol
+    m = centers.shape[-1]
+    if rotations is None:
+        w, rot = np.linalg.eigh(matrices)
+        rot, radii = rot, 1.0 / np.sqrt(w)
+    else:
+        rot = rotations
+        radii = 1.0 / np.sqrt(np.einsum("iab,iac,icb->ib", rot, matrices, rot))
+    dirs = _unit_directions(m)  # (D, m)
+    pts = centers[:, None, :] + np.einsum("iab,ib,db->ida", rot, radii, dirs)
+    rel = pts - pred.centers[k][:, None, :]
+    q = np.einsum("ida,iab,idb->id", rel, pset.matrices[k], rel)
+    e_ok = np.all(q <= 1.0 + 1e-6, axis=1)
+    return c_ok & v_ok & e_ok
