@@ -505,8 +505,12 @@ class DecisionMaker:
         q_end = np.broadcast_to(z_lin[N - 1, :n], (S, n))
         state = self.robot.link_state(q_end, np.zeros_like(q_end))
         terms = evaluate(self.robot, state, centers, P, vel, sp, gradients=True)
-        margin = momentum_margin(self.robot, pred, N)
-        c_a, g_a, c_b, g_b = _scaled_rows(terms, sp, margin[N - 1] if np.ndim(margin) else margin)
+        margin: np.ndarray | float = 0.0
+        if pred.momentum_margin is not None:
+            margin = self.robot.mass[:, None] * pred.momentum_margin[N - 1][None, :]
+        if pred.set is not None:  # soft rows: the set's velocity ball at step N, parked robot
+            margin = margin + self.robot.mass[:, None] * pred.set.velocity_radius[N - 1][None, :]
+        c_a, g_a, c_b, g_b = _scaled_rows(terms, sp, margin)
         b = self._scaled_bounds(1, 1)[0]  # (distance, momentum) bounds with the back-off
         c = np.stack([c_a, c_b])  # (2, S, N_e, N_o)
         grad = np.stack([g_a, g_b])[..., :n]

@@ -19,8 +19,10 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+from scipy.stats import chi2
 
-from planner.agents import AgentPrediction
+from planner.agents import AgentPrediction, PredictionSet
+from planner.prediction_set import MotionBounds, minkowski_ball
 from planner.scenario import Scenario
 
 #: Floor of the acceleration scale a (per axis, m/s² or rad/s²) so that Q stays positive definite.
@@ -189,3 +191,75 @@ class JointSpaceKalmanEstimator:
         qs = _constant_velocity(q, qd, self.dt, N)
         centers, matrices, vel = self.ellipsoids(qs, np.broadcast_to(qd, qs.shape))
         return AgentPrediction(centers=centers, matrices=matrices, velocities=vel)
+
+
+class KalmanSetEstimator:
+    """Prediction sets (:mod:`planner.prediction_set`) around the Kalman filter's estimate, for
+    noisy sensing of people (``prediction="set"`` with the ``kf`` mode).
+
+    The filter runs with the declared bound as its acceleration scale (Q of (6.1a) with
+    a = max a_max; no ground truth enters) and v_max as the velocity prior. At step l the centre
+    lies within z σ_x(l) + a_max t_g²/2 of the filtered prediction and its velocity within
+    z σ_v(l) + a_max t_g of the filtered velocity (z = √F⁻¹_χ²_m(1 − α), σ² the per-axis
+    variances of the filter's prediction, t_g = min(t_l, T_c Δt) as in
+    :func:`planner.prediction_set.task_space_set`); the ellipsoid is turned as its measured
+    axes turn and grown by that radius.
+    """
+
+    wants_rotations = True
+
+    def __init__(
+        self, dt: float, Tc: int, sigma: float, bounds: MotionBounds, alpha: float
+    ) -> None:
+        self.dt, self.Tc, self.bounds, self.alpha = dt, Tc, bounds, alpha
+        a = float(np.max(bounds.max_acceleration))
+        self.kf = KinematicKalmanFilter(Tc * dt, sigma, a, float(np.max(bounds.max_speed)))
+        self._rot: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self.kf.reset()
+        self._rot = []
+
+    def predict(
+        self,
+        centers: np.ndarray,
+        matrices: np.ndarray,
+        N: int,
+        rotations: np.ndarray | None = None,
+    ) -> AgentPrediction:
+        dt, h = self.dt, self.Tc * self.dt
+        x, v = self.kf.update(centers)
+        n_o, m = x.shape
+        t = dt * np.arange(1, N + 1, dtype=float)[:, None]
+        tg = np.minimum(t, h)
+        P0 = np.asarray(matrices, dtype=float)
+        if rotations is not None:
+            self._rot = [*self._rot[-1:], np.asarray(rotations, dtype=float)]
+        spin = np.zeros((n_o, m, m))
+        if len(self._rot) == 2 and self.kf.initialized:
+            R1, R0 = self._rot
+            spin = (np.eye(m) - R1 @ np.swapaxes(R0, -1, -2)) / h
+        A = np.eye(m) + t[:, :, None, None] * spin[None]
+        P_nom = np.linalg.inv(A @ np.linalg.inv(P0)[None] @ np.swapaxes(A, -1, -2))
+        pos_var, vel_var = self.kf.predicted_variances(dt, N)
+        grow = np.minimum(np.arange(N), self.Tc - 1)  # the filter's spread until t_g, too
+        pos_var, vel_var = pos_var[grow], vel_var[grow]
+        z = float(np.sqrt(chi2.ppf(1.0 - self.alpha, m)))
+        a_max = np.asarray(self.bounds.max_acceleration, dtype=float)[None]
+        v_max = np.asarray(self.bounds.max_speed, dtype=float)
+        radius = z * np.sqrt(pos_var)[:, None] + 0.5 * a_max * tg * tg
+        vel_radius = np.minimum(
+            z * np.sqrt(vel_var)[:, None] + a_max * tg, v_max[None] + np.linalg.norm(v, axis=-1)
+        )
+        pset = PredictionSet(
+            matrices=minkowski_ball(P_nom, radius),
+            center_radius=radius,
+            velocity_radius=vel_radius,
+            max_speed=v_max.copy(),
+        )
+        return AgentPrediction(
+            centers=_constant_velocity(x, v, dt, N),
+            matrices=P_nom,
+            velocities=np.broadcast_to(v, (N, *v.shape)).copy(),
+            set=pset,
+        )

@@ -63,7 +63,12 @@ import numpy as np
 
 from planner.agents import JointSpaceEstimator, TaskSpaceEstimator
 from planner.chance import ChanceEstimator
-from planner.kalman import JointSpaceKalmanEstimator, TaskSpaceKalmanEstimator, kalman_for
+from planner.kalman import (
+    JointSpaceKalmanEstimator,
+    KalmanSetEstimator,
+    TaskSpaceKalmanEstimator,
+    kalman_for,
+)
 from planner.scenario import MAX_SIGMA, Scenario
 from planner.simulation import RunOptions, Simulation
 
@@ -180,6 +185,27 @@ def make_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) ->
     return ChanceEstimator(base, thesis_cov, dt, alpha)
 
 
+#: Noise modes that take a prediction set (``prediction="set"``): the Kalman filter's estimate
+#: and covariance (:class:`planner.kalman.KalmanSetEstimator`). none, chance and kf_chance are
+#: the dissertation's point-prediction references (``prediction="point"``).
+SET_MODES: tuple[str, ...] = ("kf",)
+
+
+def set_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) -> Any:
+    """The estimation block of a noise mode with ``prediction="set"``."""
+    if mode not in SET_MODES:
+        raise ValueError(
+            f"noise mode {mode!r} plans against one predicted motion: use it with prediction "
+            f"'point'; with prediction 'set' the noise mode is {' or '.join(SET_MODES)}"
+        )
+    if scenario.agents.kind == "robot":
+        raise ValueError(
+            "the set prediction with sensor noise is implemented for people, not a master robot:"
+            " use prediction 'point' with noise on a robot-robot scenario"
+        )
+    return KalmanSetEstimator(scenario.dt, scenario.Tc, sigma, scenario.agent_bounds, alpha)
+
+
 # --------------------------------------------------------------------------------------------
 # The simulation
 # --------------------------------------------------------------------------------------------
@@ -271,6 +297,8 @@ class NoisySimulation(Simulation):
     def _mode_estimator(self) -> Any:
         if self.mode is None:
             return self.exact_estimator()
+        if self.options.prediction == "set":
+            return set_estimator(self.scenario, self.mode, self.sigma, self.alpha)
         return make_estimator(self.scenario, self.mode, self.sigma, self.alpha)
 
     def reset(self) -> None:

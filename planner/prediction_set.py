@@ -34,7 +34,7 @@ from planner.agents import AgentPrediction, PredictionSet, velocity_estimate
 #: ISO/TS 15066 takes over for speed and separation monitoring); the body's 1600 mm/s (walking)
 #: is lower, so one bound serves every ellipsoid. Acceleration: see docs/prediction_set.md.
 PERSON_MAX_SPEED = 2.0  # m/s
-PERSON_MAX_ACCELERATION = 10.0  # m/s²
+PERSON_MAX_ACCELERATION = 2.5  # m/s²
 
 
 @dataclass(frozen=True)
@@ -218,16 +218,22 @@ def joint_space_set(
     Tc: int,
     N: int,
     growth: str = "next_measurement",
+    jac_norm: object = None,
 ) -> tuple[AgentPrediction, PredictionSet]:
     """The constant-velocity prediction (4.4)–(4.5) of a master robot and its set.
 
     Every joint lies within δq_l = e t_l + a t_l²/2 of q̂(l) (e = a h/2,
     :func:`velocity_error_bound`),
     its speed within δq̇_l = e + a t_l of the estimate, both also bounded through
-    |q̇| ≤ q̇_max. A point of ellipsoid e then lies within Σ_j R_je δq_j of its predicted place,
-    and the centre velocity J(q) q̇ within Σ_j R_jc δq̇_j + Σ_j |q̂̇_j| (R_jc Σ_i δq_i +
-    Σ_i R_ic δq_i) of J(q̂) q̂̇ (each Jacobian column z_j × (c − o_j) turns with the joints
-    before j and changes with those after it).
+    |q̇| ≤ q̇_max. Each Jacobian column z_j × (c − o_j) turns with the joints before j and
+    changes with those after it, so ‖J_j(q) − J_j(q̂)‖ ≤ ΔJ_j = R_jc Σ_i δq_i + Σ_i R_ic δq_i
+    (R: :func:`lever_arms`). A point of ellipsoid e then lies within
+    Σ_j (‖J_j(q̂)‖ + λ_max + ΔJ_j) δq_j of its predicted place and the centre velocity J(q) q̇
+    within Σ_j (‖J_j(q̂)‖ + ΔJ_j) δq̇_j + Σ_j |q̂̇_j| ΔJ_j of J(q̂) q̂̇.
+
+    Args:
+        jac_norm: ‖J_j‖ of each ellipsoid centre at the predicted joints, (N, N_e, n); None:
+            the lever arms R_jc (looser).
     """
     h = Tc * dt
     q0 = history[-1]
@@ -247,16 +253,24 @@ def joint_space_set(
     qs = q0[None] + t * qd_hat[None]
     centers, matrices, vel = ellipsoids(qs, np.broadcast_to(qd_hat, qs.shape))  # type: ignore[operator]
     r_c, r_p = arms
-    radius = dq @ r_p  # (N, N_e)
-    vel_radius = (
-        dqd @ r_c
-        + (np.abs(qd_hat) @ r_c) * dq.sum(axis=1, keepdims=True)
-        + np.abs(qd_hat).sum() * (dq @ r_c)
+    lam = r_p - r_c  # λ_max of each ellipsoid where the joint moves it, (n, N_e)
+    # ‖J_j(q) − J_j(q̂)‖ ≤ R_jc Σ_i δq_i + Σ_i R_ic δq_i, (N, N_e, n)
+    dJ = r_c.T[None] * dq.sum(axis=1)[:, None, None] + (dq @ r_c)[:, :, None]
+    # ‖J_j(q̂(l))‖ (the centre's distance from axis j at the predicted joints), or the lever
+    # arms themselves (configuration-independent)
+    col = r_c.T[None] + 0 * dJ if jac_norm is None else jac_norm * (r_c.T[None] > 0)
+    moves = r_c.T[None] > 0
+    # a point: ‖Δx‖ ≤ Σ_j (‖J_j(q̂)‖ + λ_max + ΔJ_j) δq_j along the path from q̂ to q
+    radius = np.einsum("kej,kj->ke", (col + lam.T[None] + dJ) * moves, dq)
+    # the centre velocity: ‖J(q) q̇ − J(q̂) q̂̇‖ ≤ Σ_j (‖J_j(q̂)‖ + ΔJ_j) δq̇_j + Σ_j |q̂̇_j| ΔJ_j
+    vel_radius = np.einsum("kej,kj->ke", (col + dJ) * moves, dqd) + np.einsum(
+        "kej,j->ke", dJ * moves, np.abs(qd_hat)
     )
+    center_radius = np.einsum("kej,kj->ke", (col + dJ) * moves, dq)
     nominal = AgentPrediction(centers=centers, matrices=matrices, velocities=vel)
     pset = PredictionSet(
         matrices=minkowski_ball(matrices, radius),
-        center_radius=dq @ r_c,
+        center_radius=center_radius,
         velocity_radius=vel_radius,
         max_speed=np.full(centers.shape[1], np.inf),
     )
@@ -282,6 +296,8 @@ class TaskSpaceSetEstimator:
         dt, Tc: control period and sensor period (steps).
         bounds: declared bounds per ellipsoid.
     """
+
+    wants_rotations = True
 
     def __init__(self, dt: float, Tc: int, bounds: MotionBounds) -> None:
         self.dt, self.Tc, self.bounds = dt, Tc, bounds
@@ -314,6 +330,7 @@ class JointSpaceSetEstimator:
         self, dt: float, Tc: int, bounds: MotionBounds, robot: object, ellipsoids: object
     ) -> None:
         self.dt, self.Tc, self.bounds, self.ellipsoids = dt, Tc, bounds, ellipsoids
+        self.robot = robot
         self.arms = lever_arms(robot)
         self._history: list[np.ndarray] = []
 
@@ -322,9 +339,14 @@ class JointSpaceSetEstimator:
 
     def predict(self, q_m: np.ndarray, N: int) -> AgentPrediction:
         self._history = [*self._history[-1:], np.asarray(q_m, dtype=float).copy()]
+        hist, h = self._history, self.Tc * self.dt
+        qd_hat = velocity_estimate(hist, h, 1) if len(hist) >= 2 else np.zeros_like(hist[-1])
+        qs = hist[-1][None] + self.dt * np.arange(1, N + 1)[:, None] * qd_hat[None]
+        jac = self.robot.link_state(qs, np.zeros_like(qs)).jac  # type: ignore[attr-defined]
         nominal, pset = joint_space_set(
-            self._history, self.bounds, self.arms, self.ellipsoids, self.dt, self.Tc, N
-        )
+            hist, self.bounds, self.arms, self.ellipsoids, self.dt, self.Tc, N,
+            jac_norm=np.linalg.norm(jac, axis=-2),
+        )  # fmt: skip
         return with_set(nominal, pset)
 
 

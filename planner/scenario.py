@@ -90,6 +90,9 @@ MAX_SIGMA = 1.0
 #: their accepted ranges: max_speed (m/s), max_acceleration (m/s²).
 BOUND_KEYS = ("max_speed", "max_acceleration")
 BOUND_RANGES = {"max_speed": (1e-3, 100.0), "max_acceleration": (1e-3, 1e4)}
+#: A master robot's declared program limits (rad/s, rad/s²; one number or one per joint),
+#: default: its spec's joint limits.
+JOINT_BOUND_KEYS = ("max_joint_speed", "max_joint_acceleration")
 
 
 @dataclass(frozen=True)
@@ -477,6 +480,7 @@ def _robot_agents(reader: _Reader, agents: dict, slave: Robot, dt: float) -> Mas
             "dwell",
             "start_time",
             "cycles",
+            *JOINT_BOUND_KEYS,
         },
     )
     try:
@@ -575,9 +579,21 @@ def _agent_bounds(reader: _Reader, data: dict, agents: AgentModel) -> MotionBoun
     spec); a person's max_speed / max_acceleration of [agents], overridden per ellipsoid."""
     if agents.kind == "robot":
         master = agents.robot  # type: ignore[attr-defined]
-        return MotionBounds(
-            np.array(master.qd_limit, float), np.array(master.acc_limit, float), joint_space=True
-        )
+        out = []
+        for key, limit in zip(JOINT_BOUND_KEYS, (master.qd_limit, master.acc_limit), strict=True):
+            value = data["agents"].get(key)
+            if value is None:
+                out.append(np.array(limit, dtype=float))
+                continue
+            pre = "agents."
+            if isinstance(value, list):
+                arr = reader.array(data["agents"], key, pre, shape=(master.n,))
+            else:
+                arr = np.full(master.n, reader.number(data["agents"], key, pre))
+            if np.any(arr <= 0) or np.any(arr > 1e4):
+                raise reader.fail(pre + key, "must be positive and at most 1e4")
+            out.append(arr)
+        return MotionBounds(out[0], out[1], joint_space=True)
     table = data["agents"]
     default = {"max_speed": PERSON_MAX_SPEED, "max_acceleration": PERSON_MAX_ACCELERATION}
     top = {

@@ -163,6 +163,18 @@ class Simulation:
         self.decision.reset()
         self.monitor = BoundsMonitor(self.scenario)
         self._plan_prediction: AgentPrediction | None = None
+        self._prime_set_estimator()
+
+    def _prime_set_estimator(self) -> None:
+        """A set estimator first measures the agents one sensor period before the start (the
+        sensor runs before the robot moves): without a velocity the set is every velocity up to
+        v_max and the first replan could only brake."""
+        est, agents, Tc = self.estimator, self.scenario.agents, self.scenario.Tc
+        if isinstance(est, TaskSpaceSetEstimator):
+            snap = agents.snapshot(-Tc)
+            est.predict(snap.centers, snap.matrices, self.config.N, agents.rotations(-Tc))
+        elif isinstance(est, JointSpaceSetEstimator):
+            est.predict(agents.joint_position(-Tc), self.config.N)
 
     def exact_estimator(self) -> Any:
         """The estimation block for exact sensing: the predictor ``options.estimator`` of the
@@ -214,7 +226,7 @@ class Simulation:
         if self.sensor is not None:
             centers = self.sensor(self.step_index, snapshot)
         self.measured = centers
-        if isinstance(self.estimator, TaskSpaceSetEstimator):  # a tracker's bone frames too
+        if getattr(self.estimator, "wants_rotations", False):  # a tracker's bone frames too
             rotations = agents.rotations(self.step_index)
             return self.estimator.predict(centers, snapshot.matrices, N, rotations)
         return self.estimator.predict(centers, snapshot.matrices, N)

@@ -195,6 +195,13 @@ def two_link_hrc() -> str:
 # --------------------------------------------------------------------------------------------
 
 
+#: Joint speed (rad/s) and acceleration (rad/s^2) bounds a master robot declares to the slave's
+#: prediction set (planner.prediction_set): its program never exceeds them. The spec's limits
+#: (itri_7dof: up to 60 rad/s^2) would leave the slave no plan near the master; the scripted
+#: routes stay below 1.5 rad/s and 10 rad/s^2 (measured at every control step).
+MASTER_PROGRAM_LIMITS = (1.5, 10.0)
+
+
 def master_block(
     robot: Robot,
     base: np.ndarray,
@@ -222,6 +229,12 @@ def master_block(
         + kv("dwell", dwell, "rest at E_m before returning (s)")
         + kv("start_time", 0.0, "rest at S_m before moving (s)")
         + kv("cycles", 1, "out-and-back routes")
+        + kv(
+            "max_joint_speed",
+            MASTER_PROGRAM_LIMITS[0],
+            "program limits the master declares (rad/s): the prediction set's bounds",
+        )
+        + kv("max_joint_acceleration", MASTER_PROGRAM_LIMITS[1], "(rad/s^2)")
     )
 
 
