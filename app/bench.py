@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from app.noise_cli import positive_int
+from app.output import add_prediction_argument
 
 SCENARIOS = ("two_link_hrc", "two_link_rrc", "itri_hrc", "itri_rrc")
 FORMULATIONS = ("nlp", "qp", "qps")
@@ -147,6 +148,7 @@ class BenchConfig:
         quick: label only (shown in the report).
         realtime: also run every QP/QPS case with the real-time deadline T_c·Δt per replan
             (``RunOptions(realtime=True)``, rows "QP rt" / "QPS rt").
+        prediction: ``RunOptions.prediction`` of every run ("set" or "point").
         repeats: runs of every QP/QPS case (without deadline); the table shows the run with
             the median mean replan time and lists every run's mean and p99 (the machine is
             shared: a run can be slowed as a whole, e.g. 1.5× at the same iteration counts).
@@ -162,6 +164,7 @@ class BenchConfig:
     quick: bool = False
     realtime: bool = True
     repeats: int = 3
+    prediction: str = "set"
 
     @classmethod
     def quick_mode(cls) -> BenchConfig:
@@ -319,6 +322,7 @@ def run_case(
     capture: bool = False,
     progress: Callable[[str], None] | None = None,
     realtime: bool = False,
+    prediction: str = "set",
 ) -> CaseResult:
     """Run one scenario with one formulation and measure it (see the module docstring).
 
@@ -337,7 +341,9 @@ def run_case(
     from planner.simulation import RunOptions, Simulation
 
     scenario = load_scenario(name)
-    sim = Simulation(scenario, RunOptions(formulation=formulation, realtime=realtime))
+    sim = Simulation(
+        scenario, RunOptions(formulation=formulation, realtime=realtime, prediction=prediction)
+    )
     total = max_steps or scenario.max_steps
     osqp_per_replan: list[float] = []
     iters_per_replan: list[int] = []
@@ -646,6 +652,7 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] | None = None
                     time_budget_s=config.nlp_budget_s if nlp else None,
                     capture=form == "qp" and name == config.micro_scenario and i == 0,
                     progress=progress,
+                    prediction=config.prediction,
                 )
                 for i in range(1 if nlp else max(config.repeats, 1))
             ]
@@ -656,7 +663,12 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] | None = None
             if config.realtime and not nlp:
                 say(f"{name} {form} real time ...")
                 case = run_case(
-                    name, form, max_steps=config.max_steps, progress=progress, realtime=True
+                    name,
+                    form,
+                    max_steps=config.max_steps,
+                    progress=progress,
+                    realtime=True,
+                    prediction=config.prediction,
                 )
                 say(f"{name} {form} rt: {case.coverage}, {case.deadline_hits} deadline hits")
                 cases.append(case)
@@ -665,7 +677,13 @@ def run_bench(config: BenchConfig, progress: Callable[[str], None] | None = None
         if capture is None:
             say(f"capturing a {config.micro_scenario} QP replan ...")
             steps = min(config.max_steps or 60, 60)
-            capture = run_case(config.micro_scenario, "qp", max_steps=steps, capture=True).capture
+            capture = run_case(
+                config.micro_scenario,
+                "qp",
+                max_steps=steps,
+                capture=True,
+                prediction=config.prediction,
+            ).capture
         if capture is not None:
             say("micro-benchmarks: gradients ...")
             gradients = bench_gradients(capture, config.reps)
@@ -1036,6 +1054,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="runs of every QP/QPS case; the table shows the median one (default 3, --quick 1)",
     )
+    add_prediction_argument(p)
     p.add_argument(
         "--no-realtime",
         action="store_true",
@@ -1062,6 +1081,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
         changes["realtime"] = False
     if args.repeats is not None:
         changes["repeats"] = args.repeats
+    changes["prediction"] = args.prediction
     return BenchConfig(**{**asdict(cfg), **changes})
 
 

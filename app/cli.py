@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 from app.noise_cli import nonnegative_int, positive_int
+from app.output import add_prediction_argument
 from planner.exceptions import EllipsafeError
 
 EXIT_USAGE = 2
@@ -76,6 +77,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     )
     from app.noise_cli import add_noise_arguments
 
+    add_prediction_argument(p, note="; with noise, set takes --noise kf")
     add_noise_arguments(p)
     p.set_defaults(func=cmd_run)
 
@@ -95,6 +97,8 @@ def default_run_folder(
         parts.append(f"steps{args.steps}")
     if args.estimator != "ca":
         parts.append(args.estimator)
+    if args.prediction != "set":
+        parts.append(args.prediction)
     if args.realtime:
         parts.append("rt")
     if args.lookahead is not None:
@@ -122,6 +126,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         estimator=args.estimator,
         realtime=args.realtime,
         lookahead=args.lookahead,
+        prediction=args.prediction,
     )
     from app.noise_cli import make_simulation, noise_settings
 
@@ -144,7 +149,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{scenario.name} {args.formulation.upper()} c{sim.config.safety.candidate}: {reached}, "
         f"max SI {s['max_si']:.4f}, max |jerk| {s['max_abs_jerk']:.0f} rad/s³, replan median "
         f"{1e3 * s['replan_time_median_s']:.2f} ms (p99 {1e3 * s['replan_time_p99_s']:.2f} ms), "
-        f"fallbacks {s['fallbacks']} → {out}"
+        f"fallbacks {s['fallbacks']}, SI > S_a: {s['silent_violations']} silent / "
+        f"{s['agent_caused_violations']} agent-caused steps → {out}"
     )
     errors = [r["status"] for r in sim.log.replans if str(r["status"]).startswith("error")]
     if errors:  # the loop braked and went on; say why (log.json has every one)

@@ -47,6 +47,7 @@ from app.noise_cli import (
     positive_int,
     probability,
 )
+from app.output import add_prediction_argument
 from planner.exceptions import EllipsafeError
 
 VIOLATION_TOL = 1e-3
@@ -136,6 +137,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
             formulation=spec.get("formulation", "qps"),
             candidate=spec.get("candidate"),
             stop_at_goal=spec.get("steps") is None,
+            prediction=spec.get("prediction", "point"),
         )
         sim = make_noisy_simulation(
             scenario,
@@ -186,6 +188,7 @@ def make_specs(
     candidate: int | None = None,
     alpha: float = DEFAULT_ALPHA,
     steps: int | None = None,
+    prediction: str = "point",
 ) -> list[dict[str, Any]]:
     """Every run of a sweep, seeds outermost (partial results stay balanced)."""
     return [
@@ -198,6 +201,7 @@ def make_specs(
             "candidate": candidate,
             "alpha": alpha,
             "steps": steps,
+            "prediction": prediction,
         }
         for seed in range(seeds)
         for sigma in sigmas
@@ -507,6 +511,9 @@ def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
         "(default none,kf,chance)",
     )
     p.add_argument("--formulation", choices=("qp", "qps", "nlp"), default="qps")
+    add_prediction_argument(
+        p, default="point", note="; the noise modes none, chance and kf_chance take point"
+    )
     p.add_argument(
         "--candidate",
         type=int,
@@ -580,6 +587,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         candidate=args.candidate,
         alpha=args.alpha,
         steps=args.steps,
+        prediction=args.prediction,
     )
     rows = run_specs(
         specs, scheduler=args.scheduler, workers=args.workers, progress=not args.no_progress
