@@ -164,7 +164,7 @@ class BenchConfig:
     quick: bool = False
     realtime: bool = True
     repeats: int = 3
-    prediction: str = "set"
+    prediction: str = "point"
 
     @classmethod
     def quick_mode(cls) -> BenchConfig:
@@ -322,7 +322,7 @@ def run_case(
     capture: bool = False,
     progress: Callable[[str], None] | None = None,
     realtime: bool = False,
-    prediction: str = "set",
+    prediction: str = "point",
 ) -> CaseResult:
     """Run one scenario with one formulation and measure it (see the module docstring).
 

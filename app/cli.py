@@ -97,7 +97,7 @@ def default_run_folder(
         parts.append(f"steps{args.steps}")
     if args.estimator != "ca":
         parts.append(args.estimator)
-    if args.prediction != "set":
+    if args.prediction != "point":
         parts.append(args.prediction)
     if args.realtime:
         parts.append("rt")

@@ -66,7 +66,7 @@ def write_json(path: Path, obj: Any, **kwargs: Any) -> None:
 
 
 def add_prediction_argument(
-    p: argparse.ArgumentParser, default: str = "set", note: str = ""
+    p: argparse.ArgumentParser, default: str = "point", note: str = ""
 ) -> None:
     """``--prediction set|point`` (``RunOptions.prediction``)."""
     p.add_argument(

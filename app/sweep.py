@@ -511,9 +511,7 @@ def add_sweep_arguments(p: argparse.ArgumentParser) -> None:
         "(default none,kf,chance)",
     )
     p.add_argument("--formulation", choices=("qp", "qps", "nlp"), default="qps")
-    add_prediction_argument(
-        p, default="point", note="; the noise modes none, chance and kf_chance take point"
-    )
+    add_prediction_argument(p, note="; with set, the noise mode is kf")
     p.add_argument(
         "--candidate",
         type=int,

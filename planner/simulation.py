@@ -51,8 +51,9 @@ class RunOptions:
     lookahead: int | None = None
     # Agent prediction the plans are verified against: "set" (planner.prediction_set: every
     # motion within the scenario's declared agent bounds) or "point" (one predicted motion,
-    # the dissertation's section 4.2).
-    prediction: str = "set"
+    # the dissertation's section 4.2; the default until the set meets its acceptance targets:
+    # docs/prediction_set.md).
+    prediction: str = "point"
 
 
 @dataclass
