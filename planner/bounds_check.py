@@ -41,10 +41,12 @@ class BoundsMonitor:
     def _state(self, step: int, snapshot: Any) -> np.ndarray:
         if self.bounds.joint_space:
             return np.asarray(self.agents.joint_position(step), dtype=float)
-        try:
-            rot = self.agents.rotations(step)
-        except AttributeError:
-            _, rot = np.linalg.eigh(snapshot.matrices)
+        rot = getattr(snapshot, "rotations", None)
+        if rot is None:
+            try:
+                rot = self.agents.rotations(step)
+            except AttributeError:
+                _, rot = np.linalg.eigh(snapshot.matrices)
         radii = 1.0 / np.sqrt(np.einsum("iab,iac,icb->ib", rot, snapshot.matrices, rot))
         return material_points(np.asarray(snapshot.centers, float), rot, radii)
 

@@ -353,7 +353,9 @@ class InteractiveAgents:
         for hold in self._holds.values():
             velocities[hold.indices] = v_drag[hold.indices]
         self._record(step, centers, matrices)
-        return replace(base, centers=centers, matrices=matrices, velocities=velocities)
+        return replace(  # held groups turn with their handle: axes from rotations()
+            base, centers=centers, matrices=matrices, velocities=velocities, rotations=None
+        )
 
     def rotations(self, step: int) -> np.ndarray:
         """Axes of every agent ellipsoid at ``step`` (held groups turned with their handle)."""
@@ -460,6 +462,7 @@ class InteractiveAgents:
             centers=np.asarray(centers, dtype=float),
             matrices=np.asarray(matrices, dtype=float),
             velocities=np.asarray(velocities, dtype=float),
+            rotations=None,
         )
 
     # -- handles ------------------------------------------------------------------------------

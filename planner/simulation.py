@@ -89,6 +89,16 @@ class RunLog:
     steps_to_goal: int | None = None
 
 
+def axes_of(snapshot: Any, agents: Any, step: int) -> np.ndarray | None:
+    """The agents' axes at ``step``: the snapshot's, else the model's, else None."""
+    if getattr(snapshot, "rotations", None) is not None:
+        return snapshot.rotations
+    try:
+        return agents.rotations(step)
+    except AttributeError:  # a model without axes: the containment uses eigenvectors
+        return None
+
+
 def planner_config(scenario: Scenario, options: RunOptions) -> PlannerConfig:
     """PlannerConfig from the scenario's parameters and the user's options."""
     p = scenario.params
@@ -228,7 +238,7 @@ class Simulation:
             centers = self.sensor(self.step_index, snapshot)
         self.measured = centers
         if getattr(self.estimator, "wants_rotations", False):  # a tracker's bone frames too
-            rotations = agents.rotations(self.step_index)
+            rotations = axes_of(snapshot, agents, self.step_index)
             return self.estimator.predict(centers, snapshot.matrices, N, rotations)
         return self.estimator.predict(centers, snapshot.matrices, N)
 
@@ -339,10 +349,7 @@ class Simulation:
         pred = self._plan_prediction
         if pred is None or pred.set is None or not 1 <= self.plan_offset <= len(pred.centers):
             return index, None
-        try:
-            rotations = self.scenario.agents.rotations(self.step_index)
-        except AttributeError:  # a model without axes: the containment uses eigenvectors
-            rotations = None
+        rotations = axes_of(snapshot, self.scenario.agents, self.step_index)
         ok = inside_set(
             pred,
             self.plan_offset,

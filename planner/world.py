@@ -52,11 +52,13 @@ class AgentSnapshot:
         centers: x_oi, (No, m).
         matrices: P_i = R diag(r⁻²) Rᵀ, (No, m, m).
         velocities: ẋ_oi, true centre velocities, (No, m).
+        rotations: the ellipsoids' axes (columns) when the model knows them, else None.
     """
 
     centers: np.ndarray
     matrices: np.ndarray
     velocities: np.ndarray
+    rotations: np.ndarray | None = None  # axes (columns) of each ellipsoid, (No, m, m)
 
 
 @runtime_checkable
@@ -456,7 +458,7 @@ class HumanAgents:
     def snapshot_at(self, t: float) -> AgentSnapshot:
         """True ellipsoids at time t."""
         centers, rot, vel = self.pose(t)
-        return AgentSnapshot(centers, ellipsoid_matrices(rot, self.radii), vel)
+        return AgentSnapshot(centers, ellipsoid_matrices(rot, self.radii), vel, rot)
 
     def snapshot(self, step: int) -> AgentSnapshot:
         """True ellipsoids at control step ``step``."""
@@ -737,6 +739,7 @@ class MasterRobotAgents:
             centers=state.center @ rot.T + self.base_position,
             matrices=rot @ state.Q @ rot.T,
             velocities=state.vel @ rot.T,
+            rotations=rot @ state.rotation,
         )
 
     def snapshot(self, step: int) -> AgentSnapshot:
