@@ -1,16 +1,24 @@
 """The 3-D scene of the browser demo: created once per scenario, then only moved and recoloured.
 
-Nodes (names are the public handle of the browser test):
+Every node of one scenario lives under a root of its own, ``/<scenario>_<k>`` (``k`` counts the
+scenarios loaded), and a scenario switch removes that root and builds the next one under a new
+name. Reusing names would leave the browser with stale nodes: viser coalesces a pending
+"remove" with a later "add" of the same name (they share one slot of its message buffer), so a
+page that stays open keeps the old node and its old pose, and a property equal to the server's
+default (an identity orientation) is never sent again -- the two-link robot then showed a link
+folded back and the agents kept the 3-D scenario's orientation.
 
-* ``/robot`` — the planning robot from its URDF (``ViserUrdf``); ``/master`` — a master robot at
+Nodes under the root (names are the public handle of the browser test):
+
+* ``robot`` — the planning robot from its URDF (``ViserUrdf``); ``master`` — a master robot at
   its base pose, in another colour (robot–robot scenarios);
-* ``/ellipsoids/link<j>`` — the unit ellipsoid of every link's ellipsoid coordinate, translucent,
+* ``ellipsoids/link<j>`` — the unit ellipsoid of every link's ellipsoid coordinate, translucent,
   with the contour shells r_e² = 2 and 4 of Fig. 3.2 as children (``…/r2``, ``…/r4``);
-* ``/agents/<i>`` — the agent ellipsoids, coloured from green to red as their SI term nears S_a;
-* ``/handles/<group>`` — transform controls grabbing a group (a hand, an arm, the master's
+* ``agents/<i>`` — the agent ellipsoids, coloured from green to red as their SI term nears S_a;
+* ``handles/<group>`` — transform controls grabbing a group (a hand, an arm, the master's
   end-effector target);
-* ``/markers/start``, ``/markers/goal``, ``/plan`` (the planned horizon of the end-effector) and
-  ``/trace`` (its recent path).
+* ``markers/start``, ``markers/goal`` (labelled Start and Goal), ``plan`` (the planned horizon of
+  the end-effector), ``trace`` (its recent path) and ``measured`` (the sensor's noisy centres).
 
 Planar scenarios lie on the XY plane (flat ellipsoids, a small third radius) under a top view.
 """
@@ -35,7 +43,8 @@ PLAN_COLOR = (230, 120, 0)
 TRACE_COLOR = (90, 90, 90)
 MEASURED_COLOR = (20, 90, 230)  # the sensor's noisy agent centres (noise on)
 TRACE_POINTS = 300  # about 3 s of control steps
-GROUPS = ("/ellipsoids", "/agents", "/handles", "/markers")  # parent frames of the node sets
+GROUPS = ("ellipsoids", "agents", "handles", "markers")  # parent frames of the node sets
+GRID_SIZE = 8.0  # m: the ground grid reaches past the panels at any zoom a visitor starts from
 
 DragHandler = Callable[[str, str, np.ndarray, np.ndarray], None]
 """(group, phase "start" | "update" | "end", position (3,), wxyz (4,)) -> None."""
@@ -171,10 +180,20 @@ class SceneView:
         scenario: the loaded scenario (robot, start and goal, agents).
         agents: the (interactive) agent model: ``groups``, ``kind``, ``dim``, ``radii``, the master.
         on_drag: called from viser's thread pool when a handle is moved.
+        root: name of the frame every node of this scenario lives under (a name not used before
+            in this server: see the module docstring).
     """
 
-    def __init__(self, server: viser.ViserServer, scenario: Any, agents: Any, on_drag: DragHandler):
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        scenario: Any,
+        agents: Any,
+        on_drag: DragHandler,
+        root: str = "/scene",
+    ):
         self.server = server
+        self.root = root
         self.robot = scenario.robot
         self.m = int(self.robot.task_dim)
         self.planar = self.m == 2
@@ -185,12 +204,22 @@ class SceneView:
         self.show_ellipsoids = True
         self.show_contours = True
         scene = server.scene
-        self._add(scene.add_grid("/grid", 2.0, 2.0, plane="xy", cell_size=0.1, section_size=0.5))
+        self.root_frame = self._add(scene.add_frame(root, show_axes=False))
+        self._add(
+            scene.add_grid(
+                self.n("grid"),
+                GRID_SIZE,
+                GRID_SIZE,
+                plane="xy",
+                cell_size=0.1,
+                section_size=0.5,
+            )
+        )
         for group in GROUPS:
-            self._add(scene.add_frame(group, show_axes=False))
+            self._add(scene.add_frame(self.n(group), show_axes=False))
         # planning robot
-        self._add(scene.add_frame("/robot", show_axes=False))
-        self.urdf = ViserUrdf(server, self.robot.urdf_path, root_node_name="/robot")
+        self._add(scene.add_frame(self.n("robot"), show_axes=False))
+        self.urdf = ViserUrdf(server, self.robot.urdf_path, root_node_name=self.n("robot"))
         self._order = _joint_order(self.urdf, self.robot.chain.joint_names)
         self.urdf.update_cfg(np.asarray(scenario.q_start)[self._order])
         # master robot (robot–robot scenarios)
@@ -199,14 +228,17 @@ class SceneView:
             master = agents.robot
             self._add(
                 scene.add_frame(
-                    "/master",
+                    self.n("master"),
                     show_axes=False,
                     position=lift(agents.base_position),
                     wxyz=wxyz(agents.base_rot),
                 )
             )
             self.master_urdf = ViserUrdf(
-                server, master.urdf_path, root_node_name="/master", mesh_color_override=MASTER_COLOR
+                server,
+                master.urdf_path,
+                root_node_name=self.n("master"),
+                mesh_color_override=MASTER_COLOR,
             )
             self._master_order = _joint_order(self.master_urdf, master.chain.joint_names)
         self._build_link_ellipsoids()
@@ -215,6 +247,10 @@ class SceneView:
         self._build_markers(scenario)
 
     # -- construction -------------------------------------------------------------------------
+
+    def n(self, name: str) -> str:
+        """The full scene-node name of ``name`` (relative to this scenario's root)."""
+        return f"{self.root}/{name}"
 
     def _add(self, handle: Any) -> Any:
         self._nodes.append(handle)
@@ -231,11 +267,11 @@ class SceneView:
         self.link_frames: list[Any] = []
         self.contours: list[Any] = []
         for j, radii in enumerate(self.robot.ell_radii):
-            frame = self._add(scene.add_frame(f"/ellipsoids/link{j}", show_axes=False))
+            frame = self._add(scene.add_frame(f"{self.root}/ellipsoids/link{j}", show_axes=False))
             self.link_frames.append(frame)
             self._add(
                 scene.add_icosphere(
-                    f"/ellipsoids/link{j}/unit",
+                    f"{self.root}/ellipsoids/link{j}/unit",
                     radius=1.0,
                     color=ELL_COLOR,
                     subdivisions=3,
@@ -248,7 +284,7 @@ class SceneView:
             for label, r2, color in (("r2", 2.0, R2_COLOR), ("r4", 4.0, R4_COLOR)):
                 scale = float(np.sqrt(r2))
                 node = scene.add_line_segments(
-                    f"/ellipsoids/link{j}/{label}",
+                    f"{self.root}/ellipsoids/link{j}/{label}",
                     contour_rings(np.asarray(radii) * scale),
                     color,
                     thickness=1.5,
@@ -258,7 +294,7 @@ class SceneView:
             if self.planar:
                 self._add(
                     scene.add_line_segments(
-                        f"/ellipsoids/link{j}/r1",
+                        f"{self.root}/ellipsoids/link{j}/r1",
                         ellipse_loop(np.asarray(radii)),
                         ELL_COLOR,
                         thickness=2.0,
@@ -273,10 +309,10 @@ class SceneView:
         radii = np.asarray(self.agents.radii, dtype=float)
         opacity = 0.45 if self.agents.kind == "robot" else 0.75
         for i in range(self.agents.n_agents):
-            frame = self._add(scene.add_frame(f"/agents/{i}", show_axes=False))
+            frame = self._add(scene.add_frame(f"{self.root}/agents/{i}", show_axes=False))
             sphere = self._add(
                 scene.add_icosphere(
-                    f"/agents/{i}/body",
+                    f"{self.root}/agents/{i}/body",
                     radius=1.0,
                     color=level_color(0.0),
                     subdivisions=3,
@@ -300,7 +336,7 @@ class SceneView:
             pose = anchors[name]
             handle = self._add(
                 scene.add_transform_controls(
-                    f"/handles/{_node_name(name)}",
+                    f"{self.root}/handles/{node_name(name)}",
                     scale=size,
                     active_axes=(True, True, not self.planar),
                     disable_rotations=is_master,
@@ -312,7 +348,7 @@ class SceneView:
             label = "master end-effector target" if is_master else name
             self._add(
                 scene.add_label(
-                    f"/handles/{_node_name(name)}/label",
+                    f"{self.root}/handles/{node_name(name)}/label",
                     label,
                     position=(0.0, 0.0, 0.03),
                     font_screen_scale=0.8,
@@ -340,23 +376,23 @@ class SceneView:
         start = lift(self.robot.end_effector(np.asarray(scenario.q_start)).pos)
         goal = lift(np.asarray(scenario.goal_pos))
         for name, pos, color, text in (
-            ("start", start, (220, 40, 40), "S"),
-            ("goal", goal, (40, 170, 60), "E"),
+            ("start", start, (220, 40, 40), "Start"),
+            ("goal", goal, (40, 170, 60), "Goal"),
         ):
             self._add(
                 scene.add_icosphere(
-                    f"/markers/{name}", radius=0.012, color=color, position=pos, cast_shadow=False
+                    f"{self.root}/markers/{name}", radius=0.012, color=color, position=pos, cast_shadow=False
                 )
             )
             self._add(
                 scene.add_label(
-                    f"/markers/{name}/label", text, position=(0.0, 0.0, 0.02), font_screen_scale=0.9
+                    f"{self.root}/markers/{name}/label", text, position=(0.0, 0.0, 0.02), font_screen_scale=0.9
                 )
             )
         n_plan = int(scenario.N) + 1
         self.plan = self._add(
             scene.add_line_segments(
-                "/plan",
+                self.n("plan"),
                 polyline(np.repeat(start[None], n_plan, 0), n_plan),
                 PLAN_COLOR,
                 thickness=4.0,
@@ -365,7 +401,7 @@ class SceneView:
         )
         self.trace = self._add(
             scene.add_line_segments(
-                "/trace",
+                self.n("trace"),
                 polyline(start[None], TRACE_POINTS),
                 TRACE_COLOR,
                 thickness=2.0,
@@ -376,7 +412,7 @@ class SceneView:
         n_o = max(int(self.agents.n_agents), 1)
         self.measured = self._add(
             scene.add_point_cloud(
-                "/measured",
+                self.n("measured"),
                 np.zeros((n_o, 3)),
                 MEASURED_COLOR,
                 point_size=0.012,
@@ -450,17 +486,12 @@ class SceneView:
             self.measured.visible = True
 
     def remove(self) -> None:
-        """Remove every node of this scenario (each root once; children go with it)."""
-        names = {node.name for node in self._nodes}
-        for node in self._nodes:
-            parts = node.name.split("/")
-            if any("/".join(parts[:k]) in names for k in range(2, len(parts))):
-                continue  # removed with its ancestor
-            node.remove()
+        """Remove every node of this scenario (its root: viser removes the descendants too)."""
+        self.root_frame.remove()
         self._nodes.clear()
 
 
-def _node_name(group: str) -> str:
+def node_name(group: str) -> str:
     """A scene-tree-safe name for a group ("left hand" -> "left_hand")."""
     return "".join(c if c.isalnum() else "_" for c in group)
 

@@ -40,7 +40,7 @@ from app.gui import (
     PanelValues,
 )
 from app.live_plots import LivePlots
-from app.scene import TRACE_POINTS, Frame, SceneView, task_pose
+from app.scene import TRACE_POINTS, Frame, SceneView, node_name, task_pose
 from planner.interaction import InteractiveAgents
 from planner.noise import CHANCE_MODES, NoisySimulation
 from planner.safety import evaluate
@@ -182,7 +182,8 @@ class DemoApp:
         self._plan_ee: np.ndarray | None = None
 
     def _build_view(self) -> None:
-        self.scene = SceneView(self.server, self.scenario, self.agents, self.on_drag)
+        root = f"/{node_name(self.scenario.name)}_{self._scenario_epoch}"  # never reused
+        self.scene = SceneView(self.server, self.scenario, self.agents, self.on_drag, root=root)
         self.scene.set_ellipsoids_visible(bool(self.panel.show_ellipsoids.value))
         self.scene.set_contours_visible(bool(self.panel.show_contours.value))
         sc = self.scenario
