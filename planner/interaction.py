@@ -16,10 +16,19 @@ exactly as a camera would: through its pose at the control steps.
   velocity limits, so its joints -- what the joint-space estimator (4.4) measures -- move as a real
   master's would; its ellipsoids and their velocities come from its joints and joint velocities.
   After :meth:`~InteractiveAgents.resume` it returns to its script at the same limits.
+
+A person's hand cannot jump. With ``motion_bounds`` (per group: max speed in m/s and max
+acceleration in m/s²) a dragged human group does not take the pointer's pose at once: a
+:class:`MotionLimiter` (a second-order follower) moves it towards the pointer once per control step,
+never faster or harder than the bounds, until it reaches the pointer when the pointer stops. A
+browser that sends its pointer in jumps (a slow page, a quick flick) then still gives the
+estimator a motion a person could make. While :attr:`InteractiveAgents.limit_motion` is off (the
+demo is paused: no time passes) a drag places the group at once, as before.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -29,10 +38,166 @@ import numpy as np
 
 from planner.exceptions import EllipsafeError, SpecError
 
+#: The pointer "outruns" a follower once it is farther ahead than the follower's steady lag at
+#: full speed (v²/2a, the distance it needs to stop) plus this margin (m).
+OUTRUN_MARGIN = 0.02
+_REACHED = 1e-9  # m (or rad): closer than this, a follower slower than one step's Δv stops on it
+
+
+class MotionLimiter:
+    """A point following a target with bounded speed and acceleration (a second-order follower).
+
+    Each :meth:`step` of Δt heads for the target at the highest speed from which it can still stop
+    on it (decelerating by ``max_acceleration``·Δt per step: from distance d that is
+    a·Δt·(√(1/4 + 2d/(aΔt²)) − 1/2), and never more than d/Δt or ``max_speed``), changing its
+    velocity by at most ``max_acceleration``·Δt. So, at every step, with p_k its positions:
+    ‖p_(k+1) − p_k‖/Δt ≤ max_speed and ‖p_(k+1) − 2p_k + p_(k−1)‖/Δt² ≤ max_acceleration; a target
+    that stops is reached exactly, with zero velocity, without overshooting it.
+
+    Args:
+        max_speed: bound on the speed (m/s, or rad/s for an angle), > 0.
+        max_acceleration: bound on the acceleration (m/s², rad/s²), > 0.
+        dt: the step Δt (s), > 0.
+        position: the start (any shape: a point (m,), an angle (1,), …); it starts at rest.
+
+    Raises:
+        EllipsafeError: a bound or Δt not a positive finite number, a non-finite start.
+    """
+
+    def __init__(
+        self, max_speed: float, max_acceleration: float, dt: float, position: np.ndarray
+    ) -> None:
+        for name, value in (
+            ("max_speed", max_speed),
+            ("max_acceleration", max_acceleration),
+            ("dt", dt),
+        ):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise EllipsafeError(
+                    f"motion limiter: {name} must be a positive number, got {value!r}"
+                )
+        self.max_speed = float(max_speed)
+        self.max_acceleration = float(max_acceleration)
+        self.dt = float(dt)
+        self.outrun_distance = self.max_speed**2 / (2 * self.max_acceleration) + OUTRUN_MARGIN
+        self.reset(position)
+
+    def reset(self, position: np.ndarray) -> None:
+        """Put the follower at ``position``, at rest."""
+        p = np.array(position, dtype=float)
+        if not np.all(np.isfinite(p)):
+            raise EllipsafeError("motion limiter: the position must be finite")
+        self.position = p
+        self.velocity = np.zeros_like(p)
+        self.distance = 0.0  # to the target after the last step
+
+    @property
+    def outrun(self) -> bool:
+        """The target is farther ahead than the follower can keep up with (after the last step)."""
+        return self.distance > self.outrun_distance
+
+    def stopping_speed(self, distance: float) -> float:
+        """The highest speed from which the follower stops within ``distance`` (≥ 0)."""
+        a_dt = self.max_acceleration * self.dt
+        n = math.sqrt(0.25 + 2.0 * distance / (a_dt * self.dt)) - 0.5  # steps of braking
+        return min(self.max_speed, a_dt * n, distance / self.dt)
+
+    def step(self, target: np.ndarray) -> np.ndarray:
+        """Advance one step Δt towards ``target`` (the position's shape); returns the new position.
+
+        Raises:
+            EllipsafeError: a target of another shape or not finite (the follower is unchanged).
+        """
+        target = np.asarray(target, dtype=float)
+        if target.shape != self.position.shape or not np.all(np.isfinite(target)):
+            raise EllipsafeError(
+                f"motion limiter: the target must be {self.position.shape} finite numbers"
+            )
+        a_dt = self.max_acceleration * self.dt
+        error = target - self.position
+        d = float(np.linalg.norm(error))
+        if d <= _REACHED and float(np.linalg.norm(self.velocity)) <= a_dt:
+            self.position, self.velocity, self.distance = target.copy(), np.zeros_like(error), 0.0
+            return self.position.copy()
+        desired = error * (self.stopping_speed(d) / d) if d > 0 else np.zeros_like(error)
+        dv = desired - self.velocity
+        norm = float(np.linalg.norm(dv))
+        if norm > a_dt:
+            dv *= a_dt / norm
+        self.velocity = self.velocity + dv  # between v and v_des: never above max_speed
+        speed = float(np.linalg.norm(self.velocity))
+        if speed > self.max_speed:  # guard against rounding
+            self.velocity *= self.max_speed / speed
+        self.position = self.position + self.velocity * self.dt
+        self.distance = float(np.linalg.norm(target - self.position))
+        return self.position.copy()
+
+
+def _rotation_vector(r: np.ndarray) -> np.ndarray:
+    """Angle (1,) of a 2-D rotation, or the rotation vector (3,) of a 3-D one (log map)."""
+    if r.shape == (2, 2):
+        return np.array([math.atan2(r[1, 0], r[0, 0])])
+    cos = float(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))
+    angle = math.acos(cos)
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if angle < 1e-9:
+        return axis / 2.0
+    if math.pi - angle < 1e-6:  # near a half turn: the axis from the symmetric part
+        _, v = np.linalg.eigh((r + r.T) / 2.0)
+        return v[:, -1] * angle
+    return axis * (angle / (2.0 * math.sin(angle)))
+
+
+def _rotation_matrix(w: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`_rotation_vector` (Rodrigues)."""
+    if w.shape == (1,):
+        c, s = math.cos(w[0]), math.sin(w[0])
+        return np.array([[c, -s], [s, c]])
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = w / angle
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
+
+
+class PoseFollower:
+    """A dragged group's pose following the pointer's pose within a person's motion bounds.
+
+    The position follows with a :class:`MotionLimiter` at (``max_speed``, ``max_acceleration``);
+    the rotation (relative to the grab) follows as a rotation vector with the bounds divided by
+    the group's ``reach`` ρ (its farthest surface point from the pivot), so turning alone moves
+    no point of the group faster than ``max_speed`` (a turn during a move adds at most that).
+    """
+
+    def __init__(
+        self, max_speed: float, max_acceleration: float, dt: float, pose: Pose, reach: float
+    ) -> None:
+        rho = max(float(reach), 0.05)
+        self.base = pose.rotation.copy()
+        self.translation = MotionLimiter(max_speed, max_acceleration, dt, pose.position)
+        zero = _rotation_vector(np.eye(len(pose.position)))
+        self.turn = MotionLimiter(max_speed / rho, max_acceleration / rho, dt, zero)
+
+    def reset(self, pose: Pose) -> None:
+        self.translation.reset(pose.position)
+        self.turn.reset(_rotation_vector(pose.rotation @ self.base.T))
+
+    def step(self, target: Pose) -> Pose:
+        position = self.translation.step(target.position)
+        w = self.turn.step(_rotation_vector(target.rotation @ self.base.T))
+        return Pose(position, _rotation_matrix(w) @ self.base)
+
+    @property
+    def outrun(self) -> bool:
+        return self.translation.outrun
+
+
 IKSolver = Callable[[Any, np.ndarray, np.ndarray], np.ndarray | None]
 """(master robot, target in its base frame (m,), seed q (n,)) -> q, or None when out of reach."""
 
 RETURN_TOL = 1e-6  # rad: a returning master is back on its script once this close
+MAX_CATCH_UP = 100  # follower steps at most per snapshot (a simulation that skipped ahead)
 
 
 @dataclass(frozen=True)
@@ -77,8 +242,11 @@ class _GroupHold:
     centers0: np.ndarray  # (k, m)
     matrices0: np.ndarray  # (k, m, m)
     rotations0: np.ndarray | None  # (k, m, m)
-    pose: Pose
+    pose: Pose  # where the group is (its pivot's pose)
     dragging: bool = True
+    target: Pose | None = None  # where the pointer is (None: the pose)
+    follower: PoseFollower | None = None  # moves pose towards target within the motion bounds
+    step: int | None = None  # control step the pose belongs to
 
     def rel(self) -> tuple[np.ndarray, np.ndarray]:
         """R_rel and the map of a grabbed point x₀ ↦ R_rel (x₀ − p₀) + p."""
@@ -119,6 +287,8 @@ class InteractiveAgents:
         dt: control period Δt of the simulation (s).
         velocity_window_s: window of the finite difference giving a dragged agent's velocity.
         ik: inverse kinematics of the master robot (default :func:`default_ik`).
+        motion_bounds: per human group, (max speed m/s, max acceleration m/s²) of its drags
+            (:class:`PoseFollower`); a group without bounds takes the pointer's pose at once.
 
     Attributes the wrapped model has and this class does not override (``dim``, ``radii``, the
     master's ``robot``, ``base_position``, ``ellipsoids_from_joints``, …) are forwarded to it.
@@ -131,11 +301,19 @@ class InteractiveAgents:
         *,
         velocity_window_s: float = 0.05,
         ik: IKSolver | None = None,
+        motion_bounds: dict[str, tuple[float, float]] | None = None,
     ) -> None:
         self.inner = inner
         self.dt = float(dt)
         self.window = max(1, round(velocity_window_s / self.dt))
         self.ik = ik or default_ik
+        self.motion_bounds = dict(motion_bounds or {})
+        for name, (v, a) in self.motion_bounds.items():
+            self._check_group(name)
+            MotionLimiter(v, a, self.dt, np.zeros(1))  # refuses bounds that are not positive
+        #: Drags follow the pointer within the motion bounds (off: a drag places the group at
+        #: once -- the demo switches this off while paused, when no time passes).
+        self.limit_motion = bool(self.motion_bounds)
         self.reset()
 
     def __getattr__(self, name: str) -> Any:
@@ -217,7 +395,15 @@ class InteractiveAgents:
         rot0 = None if rotations is None else rotations[idx]
         self._release_agents(name, idx)
         self._holds.pop(name, None)  # re-insert last: the newest grab owns shared agents
-        self._holds[name] = _GroupHold(idx, pose, centers0, matrices0, rot0, pose, dragging=True)
+        hold = _GroupHold(idx, pose, centers0, matrices0, rot0, pose, dragging=True, target=pose)
+        bounds = self.motion_bounds.get(name)
+        if bounds is not None:
+            reach = np.linalg.norm(centers0 - pose.position, axis=-1) + np.max(
+                np.asarray(self.inner.radii, dtype=float)[idx], axis=-1
+            )
+            hold.follower = PoseFollower(*bounds, self.dt, pose, float(np.max(reach)))
+            hold.step = self._last_step
+        self._holds[name] = hold
         self._returning = False
 
     def _release_agents(self, name: str, idx: np.ndarray) -> None:
@@ -252,8 +438,35 @@ class InteractiveAgents:
         if hold is None:
             self.grab(name, pose.position, pose.rotation)
             return
-        hold.pose = pose
+        hold.target = pose
         hold.dragging = True
+        if hold.follower is None or not self.limit_motion:
+            hold.pose = pose  # at once
+            if hold.follower is not None:
+                hold.follower.reset(pose)
+
+    def _follow(self, step: int) -> None:
+        """Move every limited hold towards its pointer, one follower step per control step."""
+        for hold in self._holds.values():
+            if hold.follower is None or hold.target is None:
+                continue
+            if hold.step is None or step < hold.step:
+                hold.step = step
+                continue
+            n = min(step - hold.step, MAX_CATCH_UP)
+            if self.limit_motion:
+                for _ in range(n):
+                    hold.pose = hold.follower.step(hold.target)
+            hold.step = step
+
+    @property
+    def outrun(self) -> set[str]:
+        """Groups whose pointer is ahead of them by more than they can keep up with."""
+        return {
+            k
+            for k, h in self._holds.items()
+            if h.follower is not None and self.limit_motion and h.follower.outrun
+        }
 
     def release(self, name: str) -> None:
         """Let go of the handle; the group stays where it was left (its script stays suspended)."""
@@ -339,6 +552,7 @@ class InteractiveAgents:
         """Ground truth at control step ``step``: scripted agents, held groups where held."""
         if self.kind == "robot":
             return self._master_snapshot(step)
+        self._follow(step)
         base = self.inner.snapshot(step)
         if not self._holds:
             self._record(step, np.asarray(base.centers), np.asarray(base.matrices))
@@ -481,8 +695,9 @@ class InteractiveAgents:
         assert self._last_centers is not None
         for name, idx in self.inner.groups.items():
             hold = self._holds.get(name)
-            if hold is not None:
-                out[name] = Pose(hold.pose.position.copy(), hold.pose.rotation.copy())
+            if hold is not None:  # where its handle was left (the group may still follow it)
+                pose = hold.target or hold.pose
+                out[name] = Pose(pose.position.copy(), pose.rotation.copy())
             else:
                 out[name] = Pose(self._last_centers[np.asarray(idx)].mean(axis=0), np.eye(m))
         return out
