@@ -173,6 +173,12 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)",
     )
     p.add_argument("--port", type=_port, default=8080, help="port (default 8080; 0: any free port)")
+    p.add_argument(
+        "--no-loop",
+        dest="loop",
+        action="store_false",
+        help="do not start the run again after the goal (the Loop checkbox starts off)",
+    )
     p.set_defaults(func=cmd_serve)
 
 
@@ -182,7 +188,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     load_scenario(args.scenario)  # a bad name fails here, with one line
     _check_bind(args.host, args.port)  # viser would retry other ports forever
-    serve(args.scenario, host=args.host, port=args.port)
+    serve(args.scenario, host=args.host, port=args.port, loop=args.loop)
     return 0
 
 

@@ -5,10 +5,12 @@ reported in the panel's message line and never reaches viser's thread pool. Numb
 range are refused with a message, and the field goes back to the value in effect once typing
 pauses.
 
-Folders of the control panel (docked right): *Simulation* (scenario, run controls, speed, resume
-script), *Planner* (SI candidate, formulation, S_a, k_msi), *Sensor* (noise handling, σ, α of the
-chance constraints; Chapter 6), *View* and *Status*; the *Live plots* have a panel of their own,
-docked left.
+The control panel (docked right) opens with a heading and the scenario's description, then the
+folders *Simulation* (scenario, run controls, loop, speed, resume script), *Planner* (SI
+candidate, formulation, S_a, k_msi), *Sensor* (noise handling, σ, α of the chance constraints;
+Chapter 6), *View* (with the legend of the scene's colours) and *Status*; the *Live plots* have a
+panel of their own, docked left. Dropdowns carry no hover hint (a hint's tooltip popped up over
+the controls after every choice): what they mean is in the legend.
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ class Actions(Protocol):
     def step_once(self) -> None: ...
     def reset(self) -> None: ...
     def set_speed(self, speed: float) -> None: ...
+    def set_loop(self, loop: bool) -> None: ...
     def resume_script(self) -> None: ...
     def set_candidate(self, candidate: int) -> None: ...
     def set_formulation(self, formulation: str) -> None: ...
@@ -98,6 +101,49 @@ class PanelValues:
     sigma: float = DEFAULT_SIGMA
     alpha: float = 0.05
     sigma_unit: str = "m"  # "rad" when the agent is a master robot (noise on its joints)
+    loop: bool = False
+
+
+HEADING = (
+    "### ellipsafe: a robot arm that plans around people\n"
+    "The robot replans its motion online so that no ellipsoid of a person (or of another robot) "
+    "comes too close to the ellipsoid coordinates of its links (C.-S. Tsai, 2014). Drag a "
+    "hand's handle into its way and watch it detour, brake or evade."
+)
+
+#: The scene's colours and the plots, in the View folder: (swatch, colour, text) rows.
+LEGEND_ROWS = (
+    ("&#11044;", "rgb(40,170,60)", "link ellipsoid coordinate r<sub>e</sub>&sup2; = 1"),
+    ("&#9711;", "rgb(150,95,40)", "its contour r<sub>e</sub>&sup2; = 2 (Fig. 3.2) ..."),
+    ("&#9711;", "rgb(210,40,40)", "... and r<sub>e</sub>&sup2; = 4"),
+    ("&#11044;", "rgb(60,190,60)", "an agent (a body part, a master's link), safe ..."),
+    ("&#11044;", "rgb(235,190,50)", "... its safety index halfway to S<sub>a</sub> ..."),
+    ("&#11044;", "rgb(235,40,50)", "... at S<sub>a</sub> or above"),
+    ("&#9632;", "rgb(140,90,215)", "the master robot (robot&ndash;robot scenarios)"),
+    ("&#9644;", "rgb(230,120,0)", "planned end-effector path over the horizon"),
+    ("&#9644;", "rgb(90,90,90)", "the end-effector's recent path"),
+    ("&#9679;", "rgb(20,90,230)", "the sensor's noisy agent centres (Sensor noise on)"),
+    ("&#9679;", "rgb(220,40,40)", "Start and ..."),
+    ("&#9679;", "rgb(40,170,60)", "... Goal of the end-effector"),
+)
+LEGEND_NOTES = (
+    "SI candidate 1 (3.14) adds k<sub>dsi</sub>&middot;DSI and k<sub>msi</sub>&middot;MSI, "
+    "candidate 2 (3.16) takes the larger. QP keeps every safety row (4.37), QPS the selected "
+    "ones (4.6); NLP is offline only (<code>ellipsafe run --formulation nlp</code>). Sensor: "
+    "measurement noise on the agents (a master: its joints) every T<sub>c</sub> steps and how "
+    "the planner handles it (Chapter 6); the chance modes use candidate 2. Plots: the broad "
+    "blue band is the SI, the dashed line S<sub>a</sub>."
+)
+
+
+def legend_html() -> str:
+    """The legend as HTML (coloured swatches, then the notes on the controls and plots)."""
+    rows = "".join(
+        f'<div><span style="color: {color}">{mark}</span> {text}</div>'
+        for mark, color, text in LEGEND_ROWS
+    )
+    style = "font-size: 0.8em; line-height: 1.45; padding: 0 0.75em 0.5em 0.75em"
+    return f'<div style="{style}">{rows}<div style="margin-top: 0.4em">{LEGEND_NOTES}</div></div>'
 
 
 def candidate_label(candidate: int) -> str:
@@ -133,6 +179,8 @@ class ControlPanel:
         self._typed: dict[str, int] = {}  # per typed number: the generation of its last value
         self._typed_lock = threading.Lock()
         self._accepted = {**self._accepted_of(values), "speed": 1.0}
+        self.heading = gui.add_markdown(HEADING)
+        self.description = gui.add_markdown("")
         self._build_simulation(scenarios, values)
         self._build_planner(values)
         self._build_sensor(values)
@@ -171,6 +219,11 @@ class ControlPanel:
                 "Scenario", tuple(scenarios), initial_value=values.scenario
             )
             self.run = gui.add_button_group("Run", RUN_BUTTONS)
+            self.loop = gui.add_checkbox(
+                "Loop",
+                values.loop,
+                hint="start again 2 s after the goal once the agents' script is over",
+            )
             self.speed = gui.add_slider(
                 "Speed ×",
                 min=SPEED_RANGE[0],
@@ -200,8 +253,13 @@ class ControlPanel:
         def on_resume(_: Any) -> None:
             self.actions.resume_script()
 
+        @self._guard
+        def on_loop(_: Any) -> None:
+            self.actions.set_loop(bool(self.loop.value))
+
         self.scenario.on_update(on_scenario)
         self.run.on_click(on_run)
+        self.loop.on_update(on_loop)
         self.speed.on_update(
             self._guard(self._number("speed", SPEED_RANGE, self.actions.set_speed))
         )
@@ -214,14 +272,11 @@ class ControlPanel:
                 "SI candidate",
                 tuple(CANDIDATES),
                 initial_value=candidate_label(values.candidate),
-                hint="1: max of k_dsi·DSI + k_msi·MSI (3.14); 2: max of the two terms (3.16)",
             )
             self.formulation = gui.add_dropdown(
                 "Formulation",
                 tuple(FORMULATIONS),
                 initial_value=formulation_label(values.formulation),
-                hint="QP (4.37) with every safety row, or QPS with the selected rows (4.6). "
-                "NLP does not run in real time: use `ellipsafe run --formulation nlp`.",
             )
             # typed numbers are text fields, read here: a browser's number field clamps a value
             # on leaving it (the clamp was applied instead of refused), drops an "e" (1e2 → 12)
@@ -262,9 +317,6 @@ class ControlPanel:
                 "Noise",
                 tuple(NOISE_MODES),
                 initial_value=self._noise_shown,
-                hint="measurement noise of the agents (a master robot: of its joints) every "
-                "T_c steps, and how the planner handles it (Chapter 6); the chance modes use "
-                "candidate 2",
             )
             self.sigma = gui.add_slider(
                 f"σ ({values.sigma_unit})",
@@ -393,6 +445,7 @@ class ControlPanel:
         with gui.add_folder("View"):
             self.show_ellipsoids = gui.add_checkbox("Ellipsoid coordinates", True)
             self.show_contours = gui.add_checkbox("Contours r_e² = 2, 4", True)
+            self.legend = gui.add_html(legend_html())
 
         @self._guard
         def on_ellipsoids(_: Any) -> None:
@@ -415,9 +468,15 @@ class ControlPanel:
         finally:
             self._sync.on = False
 
+    def show_scenario(self, name: str, description: str) -> None:
+        """The description panel of a scenario (its file's ``description``)."""
+        text = " ".join(description.split()) or "(no description)"
+        self.description.content = f"**Scenario {name}.** {text}"
+
     def show(self, values: PanelValues) -> None:
         """Show a scenario's values (after loading it)."""
         self.set_value(self.scenario, values.scenario)
+        self.set_value(self.loop, values.loop)
         self.set_value(self.candidate, candidate_label(values.candidate))
         self.set_value(self.formulation, formulation_label(values.formulation))
         self.set_value(self.S_a, number_text(values.S_a))

@@ -16,10 +16,26 @@ import numpy as np
 
 PALETTE = ("#1f77b4", "#2ca02c", "#d62728", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
 MAX_POINTS = 500  # per series and push; older samples of the window are thinned by a stride
+SI_COLOR = "rgba(31, 119, 180, 0.55)"  # a broad translucent band: k_dsi·DSI stays visible on it
+#: Smallest y-span of each chart (uPlot soft limits, mode 1: the axis always reaches them). At
+#: rest the jerk is ~1e-13 and autoscaling drew that as a solid band labelled "0 / −0".
+MIN_SPAN = {"si": (0.0, 1.0), "replan": (0.0, 1.0), "jerk": (-1.0, 1.0)}
+PADDING = (12, 24, 0, 0)  # px (top, right, bottom, left): the top tick label is not clipped
+LEGEND = {"show": True, "live": False}  # values on hover widened the legend, which wrapped
 
 
-def _x_scale() -> dict[str, Any]:
-    return {"x": {"time": False, "auto": True}}
+def _scales(span: tuple[float, float]) -> dict[str, Any]:
+    lo, hi = span
+    return {
+        "x": {"time": False, "auto": True},
+        "y": {
+            "auto": True,
+            "range": {
+                "min": {"pad": 0.1, "soft": lo, "mode": 1},
+                "max": {"pad": 0.1, "soft": hi, "mode": 1},
+            },
+        },
+    }
 
 
 def _series(label: str, color: str, *, width: float = 1.5, dash: list[int] | None = None) -> dict:
@@ -65,14 +81,16 @@ class LivePlots:
             (empty, empty, empty, empty, empty),
             (
                 {"label": "t"},
-                _series("SI", PALETTE[0], width=2),
+                _series("SI", SI_COLOR, width=5),
                 _series("k_dsi·DSI", PALETTE[1]),
                 _series("k_msi·MSI", PALETTE[2]),
                 _series("S_a", "#444444", dash=[6, 4]),
             ),
             title="Safety index (worst pair)",
-            scales=_x_scale(),
+            scales=_scales(MIN_SPAN["si"]),
             axes=axes,
+            legend=LEGEND,
+            padding=PADDING,
             aspect=1.6,
         )
         self.replan = gui.add_uplot(
@@ -83,8 +101,10 @@ class LivePlots:
                 _series("budget T_c·Δt", "#444444", dash=[6, 4]),
             ),
             title="Replan time (ms)",
-            scales=_x_scale(),
+            scales=_scales(MIN_SPAN["replan"]),
             axes=axes,
+            legend=LEGEND,
+            padding=PADDING,
             aspect=1.6,
         )
         self.jerk = gui.add_uplot(
@@ -94,8 +114,10 @@ class LivePlots:
                 *(_series(f"joint {j + 1}", PALETTE[j % len(PALETTE)]) for j in range(n_joints)),
             ),
             title="Joint jerk (rad/s³)",
-            scales=_x_scale(),
+            scales=_scales(MIN_SPAN["jerk"]),
             axes=axes,
+            legend=LEGEND,
+            padding=PADDING,
             aspect=1.6,
         )
 

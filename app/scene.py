@@ -381,12 +381,19 @@ class SceneView:
         ):
             self._add(
                 scene.add_icosphere(
-                    f"{self.root}/markers/{name}", radius=0.012, color=color, position=pos, cast_shadow=False
+                    f"{self.root}/markers/{name}",
+                    radius=0.012,
+                    color=color,
+                    position=pos,
+                    cast_shadow=False,
                 )
             )
             self._add(
                 scene.add_label(
-                    f"{self.root}/markers/{name}/label", text, position=(0.0, 0.0, 0.02), font_screen_scale=0.9
+                    f"{self.root}/markers/{name}/label",
+                    text,
+                    position=(0.0, 0.0, 0.02),
+                    font_screen_scale=0.9,
                 )
             )
         n_plan = int(scenario.N) + 1

@@ -17,6 +17,15 @@ browser receives the current state). ``state_lock`` guards the simulation and it
 ``view_lock`` the scene nodes (always taken in that order). A toggle takes effect at the next
 replan (:meth:`Simulation.set_options`). An exception in a callback or in the planner is
 reported in the panel and never ends a loop.
+
+Looping (the *Loop* checkbox, on in ``ellipsafe serve``): once the robot is at its goal, at rest,
+and the agents' script is over, the run holds ``LOOP_HOLD_S`` of simulated time and starts again
+(robot at its start, agents' script from t = 0, drags undone; a master robot's cycles repeat), so
+a page opened later is never a still picture. The plots run on across a restart.
+
+Drags while playing follow the pointer within a person's motion bounds (:func:`drag_bounds`,
+:class:`planner.interaction.MotionLimiter`); while paused no time passes and a drag places the
+group at once.
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ from typing import Any
 import numpy as np
 import viser
 
+from app import page
 from app.gui import (
     DEFAULT_SIGMA,
     SIGMA_RANGE,
@@ -52,6 +62,25 @@ SCENE_HZ = 30.0
 PLOT_EVERY = 3  # drawing frames per plot/status update (about 10 Hz)
 MAX_LAG = 0.25  # s: a backlog longer than this is dropped instead of caught up
 KEEP_STEPS = 2000  # log entries kept in memory (the demo runs indefinitely)
+LOOP_HOLD_S = 2.0  # s of simulated time at the goal (script over) before a loop restarts
+MESSAGE_S = 12.0  # s a message stays in the panel
+#: Motion bounds of a dragged person's group until the scenario declares its own
+#: (``scenario.agent_bounds``): ISO 13855's hand speed K = 2000 mm/s, and 10 m/s².
+DEFAULT_MAX_SPEED = 2.0
+DEFAULT_MAX_ACCELERATION = 10.0
+
+
+def drag_bounds(scenario: Any, group_indices: Any) -> tuple[float, float]:
+    """(max speed m/s, max acceleration m/s²) of a dragged group: the smallest over its agent
+    ellipsoids of ``scenario.agent_bounds.max_speed`` / ``.max_acceleration`` (arrays per agent
+    ellipsoid) when the scenario declares them, otherwise the defaults (2.0 m/s, 10.0 m/s²)."""
+    bounds = getattr(scenario, "agent_bounds", None)
+    if bounds is None:
+        return DEFAULT_MAX_SPEED, DEFAULT_MAX_ACCELERATION
+    idx = np.asarray(group_indices, dtype=int)
+    speed = np.asarray(bounds.max_speed, dtype=float).reshape(-1)[idx]
+    accel = np.asarray(bounds.max_acceleration, dtype=float).reshape(-1)[idx]
+    return float(speed.min()), float(accel.min())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +96,13 @@ def load(name: str, options: RunOptions | None = None) -> _Loaded:
     """Load a scenario and wrap its agents so they can be dragged; sensing starts exact (the
     Sensor controls switch noise on, :meth:`NoisySimulation.set_noise`)."""
     base = load_scenario(name)
-    agents = InteractiveAgents(base.agents, base.dt)
+    bounds = (
+        {g: drag_bounds(base, idx) for g, idx in base.agents.groups.items()}
+        if base.agents.kind != "robot"  # a master follows its target at its joint limits
+        else None
+    )
+    agents = InteractiveAgents(base.agents, base.dt, motion_bounds=bounds)
+    agents.limit_motion = False  # the demo starts paused
     scenario = dataclasses.replace(base, agents=agents)
     sim = NoisySimulation(
         scenario,
@@ -108,6 +143,7 @@ class DemoApp:
         port: int = 8080,
         paced: bool = True,
         verbose: bool = False,
+        loop: bool = False,
     ) -> None:
         self.state_lock = threading.RLock()
         self.view_lock = threading.RLock()
@@ -115,7 +151,12 @@ class DemoApp:
         self.playing = False
         self.speed = 1.0
         self.messages: deque[str] = deque(maxlen=50)
+        self._message_at = 0.0  # time.monotonic() of the message shown
         self.errors = 0
+        self.loop = bool(loop)
+        self.loops = 0  # restarts so far
+        self._goal_since: float | None = None  # sim time the loop condition has held since
+        self._t_offset = 0.0  # plot time of the current run's t = 0 (plots run on across loops)
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -127,6 +168,8 @@ class DemoApp:
         self.server.scene.set_up_direction("+z")
         self._reset_counters()
         self.panel = ControlPanel(self.server.gui, self, list_scenarios(), self._panel_values())
+        self.panel.show_scenario(self.scenario.name, self.scenario.description)
+        page.prepare(self.server, self.panel.plot_panel)
         with self.view_lock:
             self._build_view()
         self.draw()
@@ -169,6 +212,7 @@ class DemoApp:
             sigma=self.sim.sigma,
             alpha=self.sim.alpha,
             sigma_unit=self.sigma_unit,
+            loop=self.loop,
         )
 
     def _reset_counters(self) -> None:
@@ -177,7 +221,7 @@ class DemoApp:
         self.fallbacks = 0
         self.last_fallback: str | None = None
         self.trace: deque[np.ndarray] = deque(maxlen=TRACE_POINTS)
-        self._rtf_samples: deque[tuple[float, float]] = deque(maxlen=200)
+        self._rtf_samples: deque[tuple[float, float]] = deque(maxlen=200)  # (wall, plot time)
         self._plan_key: int | None = None
         self._plan_ee: np.ndarray | None = None
 
@@ -278,14 +322,60 @@ class DemoApp:
                 self.report(f"planner: {type(exc).__name__}: {exc}", error=True)
                 return
             self.trace.append(np.asarray(rec.ee, dtype=float))
-            self.plots.append_step(rec.t, rec.si, rec.dsi_term, rec.msi_term, rec.qdd)
-            self._rtf_samples.append((time.perf_counter(), sim.t))
+            t = self._t_offset + rec.t  # plot time
+            self.plots.append_step(t, rec.si, rec.dsi_term, rec.msi_term, rec.qdd)
+            self._rtf_samples.append((time.perf_counter(), self._t_offset + sim.t))
             if len(sim.log.replans) > n_replans:
-                self._on_replan(sim.log.replans[-1], rec.t)
+                self._on_replan(sim.log.replans[-1], t)
             if len(sim.log.steps) > KEEP_STEPS:
                 del sim.log.steps[: len(sim.log.steps) - KEEP_STEPS]
             if len(sim.log.replans) > KEEP_STEPS:
                 del sim.log.replans[: len(sim.log.replans) - KEEP_STEPS]
+            self._check_loop()
+
+    def script_end(self) -> float:
+        """Time (s) at which the agents' script is over (0 when they have none)."""
+        return float(getattr(self.agents.inner, "duration", 0.0) or 0.0)
+
+    def _loop_ready(self) -> bool:
+        """The loop may restart: the robot at its goal, at rest, the script over, no pointer
+        holding a handle."""
+        sim = self.sim
+        return (
+            sim.t >= self.script_end()
+            and not self.agents.dragging
+            and not self.scene.dragging
+            and sim.at_goal(sim.z)
+        )
+
+    def _check_loop(self) -> None:
+        """Restart the run once the loop condition has held for LOOP_HOLD_S (under the lock)."""
+        if not self.loop or not self._loop_ready():
+            self._goal_since = None
+            return
+        sim = self.sim
+        if self._goal_since is None:
+            self._goal_since = sim.t
+        elif sim.t - self._goal_since >= LOOP_HOLD_S - 1e-9:
+            self._restart()
+
+    def _restart(self) -> None:
+        """Start the run again (the loop): like Reset, but the plots run on (under the lock)."""
+        sim = self.sim
+        self._t_offset += sim.t
+        self.agents.reset()
+        sim.reset()
+        self.trace.clear()
+        self._plan_key = self._plan_ee = None
+        self._goal_since = None
+        self.loops += 1
+        self.report(f"loop {self.loops}: at the goal and the script over: starting again")
+
+    def loop_countdown(self) -> float | None:
+        """Seconds (simulated) until the loop restarts, or None when it is not counting down."""
+        if not self.loop or self._goal_since is None:
+            return None
+        return max(0.0, LOOP_HOLD_S - (self.sim.t - self._goal_since))
 
     def _on_replan(self, entry: dict[str, Any], t: float) -> None:
         self.replans_seen += 1
@@ -311,20 +401,32 @@ class DemoApp:
         """Show a message in the panel (and keep it in :attr:`messages`)."""
         text = ("**Error:** " if error else "") + message
         self.messages.append(text)
+        self._message_at = time.monotonic()
         with contextlib.suppress(AttributeError):  # before the panel exists
             self.panel.message.content = text
 
+    def _expire_message(self) -> None:
+        """The message line empties MESSAGE_S after its message (it stayed forever)."""
+        if self._message_at and time.monotonic() - self._message_at > MESSAGE_S:
+            self._message_at = 0.0
+            self.panel.message.content = ""
+
+    def _set_playing(self, playing: bool) -> None:
+        with self.state_lock:
+            self.playing = playing
+            self.agents.limit_motion = playing  # paused: no time passes, a drag places at once
+
     def play(self) -> None:
         self._rtf_samples.clear()  # measure the real-time factor from now on
-        self.playing = True
+        self._set_playing(True)
         self._wake.set()
 
     def pause(self) -> None:
-        self.playing = False
+        self._set_playing(False)
 
     def step_once(self) -> None:
         """Pause and advance one control step."""
-        self.playing = False
+        self._set_playing(False)
         self.tick()
         self.draw()
 
@@ -334,9 +436,18 @@ class DemoApp:
             self.agents.reset()
             self.sim.reset()
             self._reset_counters()
+            self._t_offset = 0.0
+            self._goal_since = None
             self.plots.clear()
         self.report("reset")
         self.draw()
+
+    def set_loop(self, loop: bool) -> None:
+        """Loop the run (restart LOOP_HOLD_S after the goal once the script is over)."""
+        with self.state_lock:
+            self.loop = bool(loop)
+            self._goal_since = None
+        self.report("loop on: the run starts again 2 s after the goal" if loop else "loop off")
 
     def set_speed(self, speed: float) -> None:
         lo, hi = SPEED_RANGE
@@ -421,12 +532,16 @@ class DemoApp:
         with self.state_lock:
             self._scenario_epoch += 1  # events already taken from the queue are now stale
             self.loaded = loaded
+            loaded.agents.limit_motion = self.playing
             self._reset_counters()
+            self._t_offset = 0.0
+            self._goal_since = None
             with self.view_lock, self.server.atomic():
                 self.scene.remove()
                 self.plots.remove()
                 self._build_view()
             self.panel.show(self._panel_values())
+            self.panel.show_scenario(name, self.scenario.description)
         self.report(f"scenario {name} loaded")
         self.draw()
 
@@ -576,6 +691,10 @@ class DemoApp:
                 "budget_ms": 1e3 * self.scenario.Tc * self.scenario.dt,
                 "held": sorted(self.agents.held),
                 "dragging": sorted(self.agents.dragging),
+                "outrun": [(g, *self.agents.motion_bounds[g]) for g in sorted(self.agents.outrun)],
+                "loop": self.loop,
+                "loops": self.loops,
+                "restart_in": self.loop_countdown(),
                 "reachable": self.agents.target_reachable,
                 "errors": self.errors,
             }
@@ -583,6 +702,7 @@ class DemoApp:
     def update_status(self) -> None:
         s = self.status()
         self.panel.status.content = status_markdown(s)
+        self._expire_message()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -609,8 +729,11 @@ def sensor_text(noise: dict[str, Any] | None, unit: str) -> str:
 def status_markdown(s: dict[str, Any]) -> str:
     """The status panel as markdown."""
     state = "playing" if s["playing"] else "paused"
+    looping = ""
+    if s.get("loop"):
+        looping = f" · loop {s.get('loops', 0) + 1}"
     lines = [
-        f"**{s['scenario']}** · t = {s['t']:.2f} s · {state} · "
+        f"**{s['scenario']}** · t = {s['t']:.2f} s · {state}{looping} · "
         f"{s['formulation'].upper()}, candidate {s['candidate']}",
         "",
         "| | |",
@@ -647,6 +770,17 @@ def status_markdown(s: dict[str, Any]) -> str:
             "",
             f"**{doing.capitalize()}**: {what} (script suspended until *Resume script* or reset)",
         ]
+    for group, speed, accel in s.get("outrun", ()):
+        lines += [
+            "",
+            f"**The pointer outruns the {group}**: a person moves it at most {speed:g} m/s and "
+            f"{accel:g} m/s², so it follows the handle and catches up when the pointer slows.",
+        ]
+    if s.get("restart_in") is not None:
+        lines += [
+            "",
+            f"At the goal, script over: starting again in {s['restart_in']:.1f} s (Loop).",
+        ]
     if not s["reachable"]:
         lines += ["", "the master's end-effector target is out of its reach"]
     if s["errors"]:
@@ -654,7 +788,13 @@ def status_markdown(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def serve(scenario: str = DEFAULT_SCENARIO, *, host: str = "127.0.0.1", port: int = 8080) -> None:
+def serve(
+    scenario: str = DEFAULT_SCENARIO,
+    *,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    loop: bool = True,
+) -> None:
     """Run the demo until interrupted (``ellipsafe serve``); SIGTERM stops it cleanly too."""
 
     def on_term(signum: int, _frame: Any) -> None:  # docker stop (PID 1) and kill: stop cleanly
@@ -663,7 +803,7 @@ def serve(scenario: str = DEFAULT_SCENARIO, *, host: str = "127.0.0.1", port: in
     previous = signal.signal(signal.SIGTERM, on_term)  # before anything can be reached
     app: DemoApp | None = None
     try:
-        app = DemoApp(scenario, host=host, port=port, paced=True)
+        app = DemoApp(scenario, host=host, port=port, paced=True, loop=loop)
         print(f"ellipsafe demo ({scenario}) at {app.url}  (Ctrl+C to stop)", flush=True)
         app.play()
         while True:
