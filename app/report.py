@@ -31,6 +31,9 @@ def log_document(sim: Simulation, *, noise: dict[str, Any] | None = None) -> dic
             "si": _finite(s.si),
             "dsi_term": _finite(s.dsi_term),
             "msi_term": _finite(s.msi_term),
+            "governing_replan": s.governing_replan,
+            "inside_set": s.inside_set,
+            "within_bounds": s.within_bounds,
         }
         for s in log.steps
     ]
