@@ -108,6 +108,9 @@ class ReplanResult:
             linearisation and of the solver calls.
         max_si: largest true SI of the returned plan against the prediction.
         deadline_hit: the replan ran out of its real-time budget (``deadline_s``).
+        binding: the safety row of the returned plan nearest to S_a: (``"distance"`` or
+            ``"momentum"``, link ellipsoid j, agent ellipsoid i, its value g) — what the robot
+            is slowing or turning for; None without agents.
     """
 
     z: np.ndarray
@@ -121,6 +124,7 @@ class ReplanResult:
     solve_s: float
     max_si: float
     deadline_hit: bool = False
+    binding: tuple[str, int, int, float] | None = None
 
 
 def rollout(z0: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
@@ -738,9 +742,9 @@ class DecisionMaker:
             )
             solve_s += time.perf_counter() - t0
             status = f"{status}->{fallback}"
+        if fallback is not None:
+            g_result = self.true_rows(result_z, pred)
         if cfg.formulation == "qps":  # section 4.6: near-active rows of the plan handed on
-            if fallback is not None:
-                g_result = self.true_rows(result_z, pred)
             self._select_from(g_result)
         self.prev = (result_z, result_u)
         return ReplanResult(
@@ -755,7 +759,17 @@ class DecisionMaker:
             solve_s=solve_s,
             max_si=max_si,
             deadline_hit=late,
+            binding=self._binding(g_result),
         )
+
+    def _binding(self, g: np.ndarray) -> tuple[str, int, int, float] | None:
+        """The row of g (N, R) nearest to S_a, as (term, link ellipsoid, agent ellipsoid, g)."""
+        if g.size == 0:
+            return None
+        k, r = np.unravel_index(int(np.argmax(g)), g.shape)
+        pair = int(r) % self.n_pairs
+        term = "distance" if r < self.n_pairs else "momentum"
+        return term, pair // self.n_agents, pair % self.n_agents, float(g[k, r])
 
     def _candidate(
         self, z0: np.ndarray, u: np.ndarray, pred: AgentPrediction

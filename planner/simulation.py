@@ -261,6 +261,7 @@ class Simulation:
                 "fallback": result.fallback,
                 "passes": result.passes,
                 "deadline_hit": result.deadline_hit,
+                "binding": None if result.binding is None else list(result.binding),
             }
         )
 
