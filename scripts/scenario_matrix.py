@@ -37,8 +37,8 @@ THESIS_NOTE = {
 }
 
 
-def _run(name: str, formulation: str, candidate: int, out: Path) -> dict:
-    folder = out / f"{name}_{formulation}_c{candidate}"
+def _run(name: str, formulation: str, candidate: int, out: Path, prediction: str = "point") -> dict:
+    folder = out / f"{name}_{formulation}_c{candidate}_{prediction}"
     code = cli(
         [
             "run",
@@ -47,6 +47,8 @@ def _run(name: str, formulation: str, candidate: int, out: Path) -> dict:
             formulation,
             "--candidate",
             str(candidate),
+            "--prediction",
+            prediction,
             "--out",
             str(folder),
         ]
@@ -68,17 +70,19 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("runs/matrix"))
     parser.add_argument("--nlp", action="store_true")
+    parser.add_argument("--prediction", choices=("point", "set"), default="point")
     args = parser.parse_args(argv)
     rows = [
         "| scenario | formulation | candidate | steps to goal (thesis) | max SI | max SI "
-        "(recomputed) | max abs jerk (rad/s³) | fallbacks | replan median / p99 (ms) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "(recomputed) | max abs jerk (rad/s³) | fallbacks | silent / agent-caused | "
+        "replan median / p99 (ms) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     docs: dict[tuple[str, str, int], dict] = {}
     for name in SCENARIOS:
         for formulation in ("qp", "qps"):
             for candidate in (1, 2):
-                doc = _run(name, formulation, candidate, args.out)
+                doc = _run(name, formulation, candidate, args.out, args.prediction)
                 docs[(name, formulation, candidate)] = doc
                 s = doc["summary"]
                 thesis = THESIS_STEPS[name][formulation] if candidate == 1 else "–"
@@ -87,6 +91,7 @@ def main(argv: list[str] | None = None) -> None:
                     f"| {name} | {formulation.upper()} | {candidate} | {steps} ({thesis}) | "
                     f"{s['max_si']:.4f} | {recomputed_si(doc).max():.4f} | "
                     f"{s['max_abs_jerk']:.0f} | {s['fallbacks']} | "
+                    f"{s['silent_violations']} / {s['agent_caused_violations']} | "
                     f"{1e3 * s['replan_time_median_s']:.1f} / {1e3 * s['replan_time_p99_s']:.1f} |"
                 )
     text = "\n".join(rows) + "\n"
