@@ -277,14 +277,19 @@ class NoisySimulation(Simulation):
         self.mode, self.sigma, self.alpha = self._checked(
             mode, sigma, self.alpha if alpha is None else alpha
         )
-        self.sensor = self._sensor()
         uses_sigma = self.mode in ("kf", *CHANCE_MODES)
         if (
             old[0] != self.mode
             or (uses_sigma and old[1] != self.sigma)
             or (self.mode in CHANCE_MODES and old[2] != self.alpha)
         ):
-            self.estimator = self._mode_estimator()
+            try:  # a mode the prediction cannot take is refused and changes nothing
+                estimator = self._mode_estimator()
+            except ValueError:
+                self.mode, self.sigma, self.alpha = old
+                raise
+            self.estimator = estimator
+        self.sensor = self._sensor()
         forced = self._force(self.options)
         if forced != self.options:
             super().set_options(forced)
@@ -301,9 +306,8 @@ class NoisySimulation(Simulation):
             return set_estimator(self.scenario, self.mode, self.sigma, self.alpha)
         return make_estimator(self.scenario, self.mode, self.sigma, self.alpha)
 
-    def reset(self) -> None:
-        super().reset()
-        self.estimator = self._mode_estimator()
+    def _make_estimator(self) -> Any:
+        return self._mode_estimator()
 
     def set_options(self, options: RunOptions) -> None:
         super().set_options(self._force(options))

@@ -170,11 +170,15 @@ class Simulation:
         self.log = RunLog()
         self.prediction: AgentPrediction | None = None
         self.measured: np.ndarray | None = None
-        self.estimator: Any = self.exact_estimator()
+        self.estimator: Any = self._make_estimator()
         self.decision.reset()
         self.monitor = BoundsMonitor(self.scenario)
         self._plan_prediction: AgentPrediction | None = None
         self._prime_set_estimator()
+
+    def _make_estimator(self) -> Any:
+        """The estimation block of this simulation (exact sensing here; noise in subclasses)."""
+        return self.exact_estimator()
 
     def _prime_set_estimator(self) -> None:
         """A set estimator first measures the agents one sensor period before the start (the
@@ -211,12 +215,26 @@ class Simulation:
         return TaskSpaceEstimator(sc.dt, sc.Tc, self.options.estimator)
 
     def set_options(self, options: RunOptions) -> None:
-        """Switch formulation / candidate / S_a / k_msi; takes effect at the next replan."""
+        """Switch formulation / candidate / S_a / k_msi / prediction; takes effect at the next
+        replan. A new prediction rebuilds the estimator (its history is lost; a set estimator
+        measures once more, one sensor period back); an impossible combination (a set with a
+        point-only noise mode) raises ValueError and changes nothing."""
         if options == self.options:
             return
+        old = self.options
         self.options = options
+        estimator = None
+        if options.prediction != old.prediction:
+            try:
+                estimator = self._make_estimator()
+            except ValueError:
+                self.options = old
+                raise
         self.config = planner_config(self.scenario, options)
         self.decision = make_decision_maker(self.scenario, self.config)
+        if estimator is not None:
+            self.estimator = estimator
+            self._prime_set_estimator()
 
     @property
     def t(self) -> float:

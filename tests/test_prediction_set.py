@@ -252,3 +252,28 @@ def test_a_hand_that_stops_ahead_of_the_robot_is_no_silent_violation() -> None:
     assert counts["silent_violations"] == 0
     assert log.steps_to_goal is not None
     assert all(s.inside_set for s in log.steps if s.inside_set is not None)
+
+
+def test_switching_the_prediction_during_a_run_rebuilds_the_estimator() -> None:
+    from planner.noise import NoisySimulation
+    from planner.prediction_set import TaskSpaceSetEstimator
+
+    sc = load_scenario("two_link_hrc")
+    sim = NoisySimulation(sc, RunOptions(), mode=None, sigma=0.0)
+    for _ in range(4):
+        sim.step()
+    assert sim.prediction is not None and sim.prediction.set is None
+    sim.set_options(RunOptions(prediction="set"))
+    assert isinstance(sim.estimator, TaskSpaceSetEstimator)
+    for _ in range(4):
+        sim.step()
+    assert sim.prediction.set is not None
+    assert sim.log.steps[-1].inside_set is not None
+    with pytest.raises(ValueError, match="prediction"):  # a point-only mode with the set
+        sim.set_noise("none", 0.005)
+    assert sim.noise is None and sim.sensor is None  # nothing changed
+    sim.set_options(RunOptions(prediction="point"))
+    sim.set_noise("none", 0.005)
+    with pytest.raises(ValueError, match="prediction"):
+        sim.set_options(RunOptions(prediction="set"))
+    assert sim.options.prediction == "point" and sim.noise is not None
