@@ -185,6 +185,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         action="store_false",
         help="do not start the run again after the goal (the Loop checkbox starts off)",
     )
+    add_prediction_argument(p, note="; the Prediction dropdown switches it")
     p.set_defaults(func=cmd_serve)
 
 
@@ -194,7 +195,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     load_scenario(args.scenario)  # a bad name fails here, with one line
     _check_bind(args.host, args.port)  # viser would retry other ports forever
-    serve(args.scenario, host=args.host, port=args.port, loop=args.loop)
+    serve(args.scenario, host=args.host, port=args.port, loop=args.loop, prediction=args.prediction)
     return 0
 
 

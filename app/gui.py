@@ -78,6 +78,7 @@ class Actions(Protocol):
     def resume_script(self) -> None: ...
     def set_candidate(self, candidate: int) -> None: ...
     def set_formulation(self, formulation: str) -> None: ...
+    def set_prediction(self, prediction: str) -> None: ...
     def set_S_a(self, value: float) -> None: ...
     def set_k_msi(self, value: float) -> None: ...
     def set_noise_mode(self, mode: str | None) -> None: ...
@@ -102,6 +103,7 @@ class PanelValues:
     alpha: float = 0.05
     sigma_unit: str = "m"  # "rad" when the agent is a master robot (noise on its joints)
     loop: bool = False
+    prediction: str = "point"
 
 
 HEADING = (
@@ -144,6 +146,14 @@ def legend_html() -> str:
     )
     style = "font-size: 0.8em; line-height: 1.45; padding: 0 0.75em 0.5em 0.75em"
     return f'<div style="{style}">{rows}<div style="margin-top: 0.4em">{LEGEND_NOTES}</div></div>'
+
+
+#: The Prediction dropdown: what the plans are verified against (RunOptions.prediction).
+PREDICTIONS = {"one motion (thesis)": "point", "every bounded motion": "set"}
+
+
+def prediction_label(prediction: str) -> str:
+    return next(k for k, v in PREDICTIONS.items() if v == prediction)
 
 
 def candidate_label(candidate: int) -> str:
@@ -278,6 +288,11 @@ class ControlPanel:
                 tuple(FORMULATIONS),
                 initial_value=formulation_label(values.formulation),
             )
+            self.prediction = gui.add_dropdown(
+                "Prediction",
+                tuple(PREDICTIONS),
+                initial_value=prediction_label(values.prediction),
+            )
             # typed numbers are text fields, read here: a browser's number field clamps a value
             # on leaving it (the clamp was applied instead of refused), drops an "e" (1e2 → 12)
             # and sends nothing for text it cannot read (the field stayed blank)
@@ -300,8 +315,16 @@ class ControlPanel:
         def on_formulation(_: Any) -> None:
             self.actions.set_formulation(FORMULATIONS[str(self.formulation.value)])
 
+        @self._guard
+        def on_prediction(_: Any) -> None:
+            label = str(self.prediction.value)
+            if label not in PREDICTIONS:
+                raise ValueError(f"unknown prediction {label!r}")
+            self.actions.set_prediction(PREDICTIONS[label])
+
         self.candidate.on_update(on_candidate)
         self.formulation.on_update(on_formulation)
+        self.prediction.on_update(on_prediction)
         self.S_a.on_update(
             self._guard(self._number("S_a", S_A_RANGE, self.actions.set_S_a, typed=True))
         )
@@ -479,6 +502,7 @@ class ControlPanel:
         self.set_value(self.loop, values.loop)
         self.set_value(self.candidate, candidate_label(values.candidate))
         self.set_value(self.formulation, formulation_label(values.formulation))
+        self.set_value(self.prediction, prediction_label(values.prediction))
         self.set_value(self.S_a, number_text(values.S_a))
         self.set_value(self.k_msi, number_text(values.k_msi))
         self._noise_shown = noise_label(values.noise_mode)

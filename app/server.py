@@ -144,6 +144,7 @@ class DemoApp:
         paced: bool = True,
         verbose: bool = False,
         loop: bool = False,
+        prediction: str = "point",
     ) -> None:
         self.state_lock = threading.RLock()
         self.view_lock = threading.RLock()
@@ -163,7 +164,7 @@ class DemoApp:
         self._drag_lock = threading.Lock()
         self._drag_events: list[tuple[str, str, np.ndarray, np.ndarray]] = []
         self._scenario_epoch = 0  # counts scenario loads; a drag event belongs to one of them
-        self.loaded = load(scenario)
+        self.loaded = load(scenario, RunOptions(stop_at_goal=False, prediction=prediction))
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
         self.server.scene.set_up_direction("+z")
         self._reset_counters()
@@ -213,6 +214,7 @@ class DemoApp:
             alpha=self.sim.alpha,
             sigma_unit=self.sigma_unit,
             loop=self.loop,
+            prediction=self.sim.options.prediction,
         )
 
     def _reset_counters(self) -> None:
@@ -478,8 +480,10 @@ class DemoApp:
         with self.state_lock:
             sim = self.sim
             settings = {"mode": sim.mode, "sigma": sim.sigma, "alpha": sim.alpha, **changes}
-            sim.set_noise(settings["mode"], settings["sigma"], settings["alpha"])
-            self.panel.show(self._panel_values())  # under the lock: never a stale value
+            try:
+                sim.set_noise(settings["mode"], settings["sigma"], settings["alpha"])
+            finally:  # refused or not, the panel shows what is in effect
+                self.panel.show(self._panel_values())  # under the lock: never a stale value
             text = sensor_text(sim.noise, self.sigma_unit)
         self.report(f"sensor: {text}: takes effect at the next replan")
 
@@ -502,6 +506,19 @@ class DemoApp:
             raise ValueError(f"formulation must be qp or qps in the browser, got {formulation}")
         self._set_options(formulation=formulation)
 
+    def set_prediction(self, prediction: str) -> None:
+        """Plan against one predicted motion ("point") or every bounded one ("set"); a
+        combination the sensor mode cannot take is refused and the panel shows what is in
+        effect."""
+        if prediction not in ("point", "set"):
+            raise ValueError(f"prediction must be point or set, got {prediction!r}")
+        try:
+            self._set_options(prediction=prediction)
+        except ValueError:
+            with self.state_lock:
+                self.panel.show(self._panel_values())
+            raise
+
     def set_S_a(self, value: float) -> None:
         self._set_options(S_a=float(value))
 
@@ -517,13 +534,15 @@ class DemoApp:
             self.scene.set_contours_visible(visible)
 
     def select_scenario(self, name: str) -> None:
-        """Load another scenario (the planner options return to the scenario's)."""
+        """Load another scenario (the planner options return to the scenario's; the prediction
+        stays)."""
         if name == self.scenario.name:
             return
         try:
             if name not in list_scenarios():  # a browser may only pick a shipped scenario
                 raise ValueError(f"unknown scenario {name!r}")
-            loaded = load(name)
+            prediction = self.sim.options.prediction
+            loaded = load(name, RunOptions(stop_at_goal=False, prediction=prediction))
         except Exception:
             self.panel.set_value(self.panel.scenario, self.scenario.name)
             raise
@@ -679,6 +698,8 @@ class DemoApp:
                 "S_a": sim.config.safety.S_a,
                 "candidate": sim.config.safety.candidate,
                 "formulation": sim.config.formulation,
+                "prediction": sim.options.prediction,
+                "binding": self._binding_text(plan),
                 "sensor": sensor_text(sim.noise, self.sigma_unit),
                 "n_safety_constraints": None if plan is None else plan.n_safety_constraints,
                 "solver_status": None if plan is None else plan.status,
@@ -698,6 +719,18 @@ class DemoApp:
                 "reachable": self.agents.target_reachable,
                 "errors": self.errors,
             }
+
+    def _binding_text(self, plan: Any) -> str | None:
+        """What the plan keeps its distance or its speed for: the row nearest to S_a."""
+        if plan is None or plan.binding is None:
+            return None
+        term, _link, agent, g = plan.binding
+        if g < 0.5 * self.sim.config.safety.S_a:
+            return None
+        names = getattr(self.agents, "names", None) or []
+        who = names[agent] if agent < len(names) else f"agent ellipsoid {agent}"
+        what = "approach speed (MSI)" if term == "momentum" else "distance (DSI)"
+        return f"{what} to {who}, SI {g:.2f} in the plan"
 
     def update_status(self) -> None:
         s = self.status()
@@ -726,6 +759,12 @@ def sensor_text(noise: dict[str, Any] | None, unit: str) -> str:
     return text
 
 
+PREDICTION_TEXT = {
+    "point": "one predicted motion (thesis)",
+    "set": "every motion within the agents' bounds",
+}
+
+
 def status_markdown(s: dict[str, Any]) -> str:
     """The status panel as markdown."""
     state = "playing" if s["playing"] else "paused"
@@ -742,6 +781,8 @@ def status_markdown(s: dict[str, Any]) -> str:
         + (" (at the goal, at rest)" if s["at_goal"] else "")
         + " |",
         f"| SI now | {_fmt(s['si'])} (S_a = {s['S_a']:g}) |",
+        f"| prediction | {PREDICTION_TEXT.get(s.get('prediction', 'point'), '–')} |",
+        f"| slowing for | {s.get('binding') or 'nothing near'} |",
         f"| sensor | {s['sensor']} |",
         f"| safety constraints in the QP | {s['n_safety_constraints'] or 0} |",
         f"| solver status | {s['solver_status'] or '–'} |",
@@ -794,6 +835,7 @@ def serve(
     host: str = "127.0.0.1",
     port: int = 8080,
     loop: bool = True,
+    prediction: str = "point",
 ) -> None:
     """Run the demo until interrupted (``ellipsafe serve``); SIGTERM stops it cleanly too."""
 
@@ -803,7 +845,7 @@ def serve(
     previous = signal.signal(signal.SIGTERM, on_term)  # before anything can be reached
     app: DemoApp | None = None
     try:
-        app = DemoApp(scenario, host=host, port=port, paced=True, loop=loop)
+        app = DemoApp(scenario, host=host, port=port, paced=True, loop=loop, prediction=prediction)
         print(f"ellipsafe demo ({scenario}) at {app.url}  (Ctrl+C to stop)", flush=True)
         app.play()
         while True:

@@ -10,7 +10,14 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from app.gui import CANDIDATES, DEFAULT_SIGMA, FORMULATIONS, candidate_label, noise_label
+from app.gui import (
+    CANDIDATES,
+    DEFAULT_SIGMA,
+    FORMULATIONS,
+    candidate_label,
+    noise_label,
+    prediction_label,
+)
 from app.scene import lift
 from app.server import DemoApp, status_markdown
 from planner.safety import evaluate
@@ -32,6 +39,7 @@ def fresh(app: DemoApp) -> DemoApp:
     app.pause()
     if app.scenario.name != "two_link_hrc":
         app.panel.scenario.value = "two_link_hrc"
+    app.panel.prediction.value = prediction_label("point")
     app.panel.noise.value = noise_label(None)  # exact sensing (before the candidate: chance
     app.panel.sigma.value = DEFAULT_SIGMA  # modes keep candidate 2)
     app.panel.alpha.value = "0.05"
@@ -153,6 +161,30 @@ def test_switching_candidate_or_formulation_changes_the_planner_at_the_next_repl
     qp_rows = app.sim.log.replans[-1]["n_safety_constraints"]
     all_rows = app.sim.config.N * 2 * app.sim.robot.n_ell * app.agents.n_agents
     assert qp_rows == all_rows > qps_rows  # QP: every row of (4.37); QPS: the selected ones
+
+
+def test_the_prediction_dropdown_plans_against_the_set_and_says_what_it_slows_for(
+    fresh: DemoApp,
+) -> None:
+    app = fresh
+    app.panel.prediction.value = prediction_label("set")
+    assert app.sim.options.prediction == "set"
+    app.advance(90)
+    assert app.sim.prediction is not None and app.sim.prediction.set is not None
+    assert any(s.inside_set is not None for s in app.sim.log.steps)
+    s = app.status()
+    assert s["prediction"] == "set"
+    assert "every motion within the agents' bounds" in status_markdown(s)
+    # a point-only noise mode is refused with the set: one message, the panel shows what holds
+    app.panel.noise.value = noise_label("none")
+    assert app.sim.mode is None and app.panel.noise.value == noise_label(None)
+    assert app.messages[-1].startswith("**Error:**") and "prediction 'point'" in app.messages[-1]
+    app.panel.noise.value = noise_label("kf")  # the filter's set is allowed
+    assert app.sim.mode == "kf" and app.sim.options.prediction == "set"
+    app.panel.noise.value = noise_label(None)
+    app.panel.scenario.value = "itri_hrc"  # the prediction stays across a scenario switch
+    assert app.sim.options.prediction == "set"
+    assert app.panel.prediction.value == prediction_label("set")
 
 
 def test_bad_gui_values_are_refused_with_a_message(fresh: DemoApp) -> None:
