@@ -43,7 +43,12 @@ PLAN_COLOR = (230, 120, 0)
 TRACE_COLOR = (90, 90, 90)
 MEASURED_COLOR = (20, 90, 230)  # the sensor's noisy agent centres (noise on)
 TRACE_POINTS = 300  # about 3 s of control steps
-GROUPS = ("ellipsoids", "agents", "handles", "markers")  # parent frames of the node sets
+GROUPS = ("ellipsoids", "agents", "handles", "markers")
+SET_COLOR = (
+    70,
+    130,
+    230,
+)  # the prediction set's grown ellipsoids  # parent frames of the node sets
 GRID_SIZE = 8.0  # m: the ground grid reaches past the panels at any zoom a visitor starts from
 
 DragHandler = Callable[[str, str, np.ndarray, np.ndarray], None]
@@ -67,6 +72,9 @@ class Frame:
         anchors: handle pose (position (m,), rotation (m, m)) of every group not being dragged.
         measured: the last noisy measurement of the agent centres, (N_o, m), or None (exact
             sensing, or a master robot, whose joints are measured).
+        set_centers, set_matrices: the prediction set's grown ellipsoids at the end of the
+            steps the plan executes (what the robot guards against), or None (point
+            prediction).
     """
 
     q: np.ndarray
@@ -80,6 +88,8 @@ class Frame:
     master_q: np.ndarray | None = None
     anchors: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     measured: np.ndarray | None = None
+    set_centers: np.ndarray | None = None
+    set_matrices: np.ndarray | None = None
 
 
 def lift(x: np.ndarray) -> np.ndarray:
@@ -325,6 +335,26 @@ class SceneView:
             self.agent_frames.append(frame)
             self.agent_spheres.append(sphere)
             self._agent_colors.append(None)
+        # the prediction set's grown ellipsoids, faint (shown with the set prediction only)
+        self.set_frames: list[Any] = []
+        self.set_spheres: list[Any] = []
+        for i in range(self.agents.n_agents):
+            frame = self._add(scene.add_frame(f"{self.root}/agent_sets/{i}", show_axes=False))
+            frame.visible = False
+            sphere = self._add(
+                scene.add_icosphere(
+                    f"{self.root}/agent_sets/{i}/body",
+                    radius=1.0,
+                    color=SET_COLOR,
+                    subdivisions=2,
+                    opacity=0.15,
+                    cast_shadow=False,
+                    receive_shadow=False,
+                )
+            )
+            self.set_frames.append(frame)
+            self.set_spheres.append(sphere)
+        self._sets_shown = False
 
     def _build_handles(self, on_drag: DragHandler) -> None:
         scene = self.server.scene
@@ -475,6 +505,7 @@ class SceneView:
             if color != self._agent_colors[i]:
                 self.agent_spheres[i].color = color
                 self._agent_colors[i] = color
+        self._update_sets(frame)
         dragging = self.dragging
         for name, handle in self.handles.items():
             if name in dragging or name not in frame.anchors:
@@ -491,6 +522,25 @@ class SceneView:
         else:
             self.measured.points = lift(frame.measured).astype(np.float32)
             self.measured.visible = True
+
+    def _update_sets(self, frame: Frame) -> None:
+        """Show the grown ellipsoids of the prediction set faintly, or hide them."""
+        if frame.set_centers is None or frame.set_matrices is None:
+            if self._sets_shown:
+                for node in self.set_frames:
+                    node.visible = False
+                self._sets_shown = False
+            return
+        radii, axes = ellipsoid_axes(frame.set_matrices)
+        quat = wxyz(axes)
+        pos = lift(frame.set_centers)
+        for i, node in enumerate(self.set_frames):
+            node.position = pos[i]
+            node.wxyz = quat[i]
+            self.set_spheres[i].scale = self._radii3(radii[i])
+            if not self._sets_shown:
+                node.visible = True
+        self._sets_shown = True
 
     def remove(self) -> None:
         """Remove every node of this scenario (its root: viser removes the descendants too)."""

@@ -637,6 +637,12 @@ class DemoApp:
         trace = np.array(self.trace) if self.trace else np.zeros((0, sim.robot.task_dim))
         noisy = sim.sensor is not None and agents.kind != "robot" and sim.measured is not None
         measured = np.array(sim.measured) if noisy else None  # a master's joints: not drawn
+        set_centers = set_matrices = None
+        pred = sim.prediction
+        guarded = sim.options.prediction == "set" and pred is not None and pred.set is not None
+        if guarded and pred is not None and len(pred.centers) >= sim.config.Tc:
+            k = sim.config.Tc - 1  # the end of the steps the plan executes
+            set_centers, set_matrices = np.array(pred.centers[k]), np.array(pred.set.matrices[k])
         frame = Frame(
             q=np.array(q),
             link_centers=np.zeros(0),
@@ -649,6 +655,8 @@ class DemoApp:
             master_q=master_q,
             anchors=anchors,
             measured=measured,
+            set_centers=set_centers,
+            set_matrices=set_matrices,
         )
         return frame, (q, qd, snap), sim
 

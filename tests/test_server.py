@@ -172,6 +172,10 @@ def test_the_prediction_dropdown_plans_against_the_set_and_says_what_it_slows_fo
     app.advance(90)
     assert app.sim.prediction is not None and app.sim.prediction.set is not None
     assert any(s.inside_set is not None for s in app.sim.log.steps)
+    app.draw()  # the grown ellipsoids are shown faintly, each containing its agent
+    assert all(node.visible for node in app.scene.set_frames)
+    for sphere, radii in zip(app.scene.set_spheres, app.agents.radii, strict=True):
+        assert min(sphere.scale[:2]) >= min(radii) - 1e-9
     s = app.status()
     assert s["prediction"] == "set"
     assert "every motion within the agents' bounds" in status_markdown(s)
@@ -185,6 +189,9 @@ def test_the_prediction_dropdown_plans_against_the_set_and_says_what_it_slows_fo
     app.panel.scenario.value = "itri_hrc"  # the prediction stays across a scenario switch
     assert app.sim.options.prediction == "set"
     assert app.panel.prediction.value == prediction_label("set")
+    app.panel.prediction.value = prediction_label("point")
+    app.draw()
+    assert not any(node.visible for node in app.scene.set_frames)
 
 
 def test_bad_gui_values_are_refused_with_a_message(fresh: DemoApp) -> None:
