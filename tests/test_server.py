@@ -504,3 +504,30 @@ def test_typed_numbers_are_read_from_the_text_as_typed(fresh: DemoApp) -> None:
         assert "S_a" in app.messages[-1] and "refused" in app.messages[-1]
         assert app.panel.S_a.value == "1"  # shown again (settle_s = 0 here)
     assert "S_a = (empty) refused" in app.messages[-4]
+
+
+def test_a_hand_dragged_ahead_of_the_robot_and_let_go_is_no_silent_violation(
+    fresh: DemoApp,
+) -> None:
+    """The issue's new-user check: drag a hand ahead of the robot toward the goal and let go.
+    With one predicted motion the robot, following the hand, is caught by its stop (SI over
+    S_a under verified plans, the hand within its bounds); with the set no step is."""
+    from planner.simulation import violation_counts
+
+    app = fresh
+    silent = {}
+    for prediction in ("point", "set"):
+        app.reset()
+        app.panel.prediction.value = prediction_label(prediction)
+        app.agents.limit_motion = True  # as while playing: the hand follows within its bounds
+        app.advance(60)
+        start = app.agents.anchors()["left_hand"].position
+        path = start + np.linspace(0, 1, 40)[:, None] * (np.array([0.5, -0.2]) - start)
+        _drag(app, "left_hand", path, steps_per_point=1)
+        app.advance(150)
+        counts = violation_counts(app.sim.log, app.sim.config.safety.S_a)
+        assert counts["steps_outside_bounds"] == 0
+        silent[prediction] = counts["silent_violations"]
+        assert app.status()["binding"] is not None  # the status says what it slows for
+        app.agents.resume()
+    assert silent["point"] > 0 and silent["set"] == 0, silent
