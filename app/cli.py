@@ -213,6 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench.register(sub)
     register_sweep(sub)
+    from app import fit_cli
+
+    fit_cli.register(sub)
     return parser
 
 

@@ -1,7 +1,9 @@
 """Batched forward kinematics and Jacobians of a serial URDF chain.
 
 The URDF is parsed once (yourdfpy) into a chain of revolute joints with the fixed transforms
-between them collapsed; every function below then works on numpy arrays with any leading batch
+between them collapsed: fixed joints, and *held* joints (prismatic joints such as a gripper's
+fingers, or any joint the spec names in ``hold``) that stay at one value and so become fixed
+transforms too (a ``<mimic>`` joint follows the held joint it mimics); every function below then works on numpy arrays with any leading batch
 shape ``(...)``, e.g. a whole planning horizon of configurations in one call.
 
 Conventions:
@@ -15,6 +17,7 @@ moved by joint k has dp/dq_k = z_k × (p − o_k); joints that do not move the l
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,6 +49,8 @@ class Chain:
         link_joint: nearest actuated ancestor of each link (−1: the base), shape (L,).
         link_offset: fixed transform from that joint's frame to the link frame, shape (L, 4, 4).
         moves: ``moves[l, j]`` is True when joint j moves link l, shape (L, n).
+        held: the joints held at a fixed value (name, value), in URDF order; they are not
+            among ``joint_names`` (a full configuration for a URDF viewer adds them back).
     """
 
     joint_names: tuple[str, ...]
@@ -61,6 +66,7 @@ class Chain:
     moves: np.ndarray
     _k: np.ndarray
     _k2: np.ndarray
+    held: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         # Caches derived from the fields (not part of the constructor).
@@ -86,13 +92,20 @@ class Chain:
         return len(self.joint_names)
 
     @classmethod
-    def from_urdf(cls, path: str | Path) -> Chain:
-        """Parse a URDF of revolute and fixed joints.
+    def from_urdf(cls, path: str | Path, hold: dict[str, float] | None = None) -> Chain:
+        """Parse a URDF of revolute, continuous, prismatic and fixed joints.
+
+        Revolute and continuous joints are planned unless ``hold`` names them; prismatic joints
+        are held: at ``hold[name]`` if given, else at 0 clipped to their limits. A mimic joint
+        of a held joint is held at multiplier·value + offset.
 
         Raises:
-            SpecError: the file cannot be parsed or holds an unsupported joint type.
+            SpecError: the file cannot be parsed, holds an unsupported joint type, ``hold``
+                names an unknown joint or a value outside its limits, or a held joint mimics
+                a planned one.
         """
         path = Path(path)
+        hold = dict(hold or {})
         try:
             urdf = yourdfpy.URDF.load(
                 str(path),
@@ -110,6 +123,7 @@ class Chain:
         if len(roots) != 1:
             raise SpecError(f"{path}: expected one root link, found {roots}")
         root = roots[0]
+        held = _held_values(path, urdf.robot.joints, hold)
 
         joint_names: list[str] = []
         joint_parent: list[int] = []
@@ -126,7 +140,10 @@ class Chain:
             link, anc, offset = stack.pop()
             for joint in children.get(link, []):
                 origin = np.eye(4) if joint.origin is None else np.asarray(joint.origin, float)
-                if joint.type in ("revolute", "continuous"):
+                if joint.name in held:
+                    child_anc = anc
+                    child_off = offset @ origin @ _joint_motion(joint, held[joint.name])
+                elif joint.type in ("revolute", "continuous"):
                     axis = np.asarray(joint.axis if joint.axis is not None else (1, 0, 0), float)
                     axis = axis / np.linalg.norm(axis)
                     joint_names.append(joint.name)
@@ -176,7 +193,14 @@ class Chain:
             moves=moves,
             _k=np.array([g[0] for g in gens]).reshape(n, 3, 3),
             _k2=np.array([g[1] for g in gens]).reshape(n, 3, 3),
+            held=tuple((j.name, held[j.name]) for j in urdf.robot.joints if j.name in held),
         )
+
+    def full_configuration(self, q: np.ndarray) -> dict[str, float]:
+        """Every movable joint's value by name (planned from ``q``, held at theirs)."""
+        out = {name: float(v) for name, v in zip(self.joint_names, np.asarray(q), strict=True)}
+        out.update(self.held)
+        return out
 
     def link_index(self, name: str) -> int:
         """Index of a link by name.
@@ -243,6 +267,96 @@ class Chain:
         else:
             z = np.einsum("...ab,...b->...a", joint_frames[..., :3, :3], self.joint_axis)
         return z, joint_frames[..., :3, 3]
+
+
+def rpy_matrix(rpy: np.ndarray) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) (the URDF convention) of rpy (..., 3), shape (..., 3, 3)."""
+    rpy = np.asarray(rpy, dtype=float)
+    cr, cp, cy = np.cos(rpy[..., 0]), np.cos(rpy[..., 1]), np.cos(rpy[..., 2])
+    sr, sp, sy = np.sin(rpy[..., 0]), np.sin(rpy[..., 1]), np.sin(rpy[..., 2])
+    out = np.empty((*rpy.shape[:-1], 3, 3))
+    out[..., 0, 0] = cy * cp
+    out[..., 0, 1] = cy * sp * sr - sy * cr
+    out[..., 0, 2] = cy * sp * cr + sy * sr
+    out[..., 1, 0] = sy * cp
+    out[..., 1, 1] = sy * sp * sr + cy * cr
+    out[..., 1, 2] = sy * sp * cr - cy * sr
+    out[..., 2, 0] = -sp
+    out[..., 2, 1] = cp * sr
+    out[..., 2, 2] = cp * cr
+    return out
+
+
+def matrix_rpy(rot: np.ndarray) -> np.ndarray:
+    """The rpy (3,) of a rotation matrix, inverse of :func:`rpy_matrix` (pitch in [−π/2, π/2])."""
+    pitch = math.atan2(-rot[2, 0], math.hypot(rot[0, 0], rot[1, 0]))
+    if abs(math.cos(pitch)) < 1e-9:  # gimbal lock: put the whole rotation into roll
+        return np.array([math.atan2(-rot[1, 2], rot[1, 1]), pitch, 0.0])
+    return np.array([math.atan2(rot[2, 1], rot[2, 2]), pitch, math.atan2(rot[1, 0], rot[0, 0])])
+
+
+def _unit_axis(joint: yourdfpy.Joint) -> np.ndarray:
+    axis = np.asarray(joint.axis if joint.axis is not None else (1, 0, 0), float)
+    return axis / np.linalg.norm(axis)
+
+
+def _joint_motion(joint: yourdfpy.Joint, value: float) -> np.ndarray:
+    """The 4×4 motion of a joint at ``value``: a rotation about or a shift along its axis."""
+    axis = _unit_axis(joint)
+    out = np.eye(4)
+    if joint.type == "prismatic":
+        out[:3, 3] = value * axis
+    else:
+        k, k2 = _rotation_generators(axis)
+        out[:3, :3] += math.sin(value) * k + (1.0 - math.cos(value)) * k2
+    return out
+
+
+def _held_values(path: Path, joints: list, hold: dict[str, float]) -> dict[str, float]:
+    """The value of every held joint: those named in ``hold``, every prismatic joint and every
+    mimic of a held joint."""
+    by_name = {j.name: j for j in joints}
+    for name, value in hold.items():
+        joint = by_name.get(name)
+        if joint is None or joint.type == "fixed":
+            raise SpecError(f"{path}: hold: {name!r} is not a movable joint of the URDF")
+        if not math.isfinite(value):
+            raise SpecError(f"{path}: hold: {name} must be finite")
+        if joint.type in ("revolute", "prismatic") and joint.limit is not None:
+            lo, hi = float(joint.limit.lower or 0.0), float(joint.limit.upper or 0.0)
+            if not lo - 1e-12 <= value <= hi + 1e-12:
+                raise SpecError(f"{path}: hold: {name} = {value:g} outside [{lo:g}, {hi:g}]")
+    values: dict[str, float] = {}
+    for joint in joints:
+        if joint.mimic is not None:
+            continue
+        if joint.name in hold:
+            values[joint.name] = float(hold[joint.name])
+        elif joint.type == "prismatic":
+            lo = hi = 0.0
+            if joint.limit is not None:
+                lo, hi = float(joint.limit.lower or 0.0), float(joint.limit.upper or 0.0)
+            values[joint.name] = float(np.clip(0.0, lo, hi))
+        elif joint.type not in ("revolute", "continuous", "fixed"):
+            raise SpecError(f"{path}: joint {joint.name!r} has unsupported type {joint.type}")
+    for joint in joints:
+        if joint.mimic is None:
+            continue
+        source = joint.mimic.joint
+        if source in values:
+            mult = 1.0 if joint.mimic.multiplier is None else float(joint.mimic.multiplier)
+            off = 0.0 if joint.mimic.offset is None else float(joint.mimic.offset)
+            values[joint.name] = mult * values[source] + off
+        elif joint.type == "prismatic" or joint.name in hold:
+            raise SpecError(
+                f"{path}: joint {joint.name!r} mimics {source!r}, which is not held "
+                "(hold both, or neither)"
+            )
+        else:
+            raise SpecError(
+                f"{path}: joint {joint.name!r}: mimic joints are only supported when held"
+            )
+    return values
 
 
 # skew(v) = v @ _SKEW reshaped to 3×3: [[0, −v2, v1], [v2, 0, −v0], [−v1, v0, 0]].

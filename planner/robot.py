@@ -13,8 +13,9 @@ from xml.etree import ElementTree
 
 import numpy as np
 
+from planner import urdf_packages
 from planner.exceptions import SpecError
-from planner.kinematics import Chain, jacobian_columns, skew
+from planner.kinematics import Chain, jacobian_columns, rpy_matrix, skew
 from planner.paths import ROBOTS_DIR
 from planner.tomlio import read_toml
 
@@ -79,6 +80,8 @@ class Robot:
         ell_origin: ellipsoid origins in their link frames, (N_e, 3).
         ell_radii: unit-ellipsoid radii λ, (N_e, m).
         mass: link masses M_j, (N_e,).
+        ell_rpy: orientation of each ellipsoid coordinate in its link frame (roll, pitch, yaw,
+            the URDF convention), (N_e, 3); ``None``: every ellipsoid along its link's axes.
     """
 
     name: str
@@ -91,6 +94,7 @@ class Robot:
     ell_origin: np.ndarray
     ell_radii: np.ndarray
     mass: np.ndarray
+    ell_rpy: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -122,6 +126,9 @@ class Robot:
         ne = len(self.ell_link)
         shift = np.broadcast_to(np.eye(4), (ne, 4, 4)).copy()
         shift[:, :3, 3] = self.ell_origin
+        if self.ell_rpy is not None:  # only rotated ones: the others keep an exact identity
+            turned = np.any(self.ell_rpy != 0.0, axis=1)
+            shift[turned, :3, :3] = rpy_matrix(self.ell_rpy[turned])
         links = np.append(self.ell_link, self.ee_link)
         offsets = np.concatenate(
             [chain.link_offset[self.ell_link] @ shift, chain.link_offset[[self.ee_link]]]
@@ -307,9 +314,9 @@ def _check_chain(urdf_path: Path, chain: Chain) -> None:
 SPEC_MAX_MAGNITUDE = 1e4
 #: The keys a robot spec may have, per table (a misspelt key is an error, not ignored).
 SPEC_KEYS = {
-    "": {"name", "urdf", "task_dim", "ee_link", "limits", "ellipsoids"},
+    "": {"name", "urdf", "task_dim", "ee_link", "limits", "ellipsoids", "hold"},
     "limits.": {"acceleration"},
-    "ellipsoids[].": {"link", "origin", "radii", "mass"},
+    "ellipsoids[].": {"link", "origin", "radii", "mass", "rpy"},
 }
 
 
@@ -350,12 +357,23 @@ def load_robot(name_or_path: str | Path) -> Robot:
         return value
 
     name = str(get("name", str))
-    urdf_path = path.parent / str(get("urdf", str))
+    try:  # a path relative to the spec, or package://example-robot-data/... (ellipsafe[robots])
+        urdf_path = urdf_packages.resolve(str(get("urdf", str)), path.parent)
+    except SpecError as exc:
+        raise SpecError(f"{path}: urdf: {exc}") from None
     if not urdf_path.exists():
         raise SpecError(f"{path}: urdf: no such file {urdf_path}")
     _check_urdf_xml(urdf_path)
+    hold_table = data.get("hold", {})
+    if not isinstance(hold_table, dict) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in hold_table.values()
+    ):
+        raise SpecError(f"{path}: hold must be a table of joint = value (numbers)")
     with np.errstate(invalid="ignore", divide="ignore"):  # a zero axis is reported below
-        chain = Chain.from_urdf(urdf_path)
+        try:
+            chain = Chain.from_urdf(urdf_path, {str(k): float(v) for k, v in hold_table.items()})
+        except SpecError as exc:
+            raise SpecError(f"{path}: {exc}") from None
     _check_chain(urdf_path, chain)
     task_dim = int(get("task_dim", int))  # type: ignore[arg-type]
     if task_dim not in (2, 3):
@@ -374,7 +392,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
     ells = get("ellipsoids", list)
     if not ells:
         raise SpecError(f"{path}: ellipsoids must list at least one ellipsoid coordinate")
-    links, origins, radii, masses = [], [], [], []
+    links, origins, radii, masses, rpys = [], [], [], [], []
     for k, ell in enumerate(ells):  # type: ignore[arg-type]
         pre = f"ellipsoids[{k}]."
         if not isinstance(ell, dict):
@@ -393,6 +411,10 @@ def load_robot(name_or_path: str | Path) -> Robot:
         if not np.all(np.isfinite(inv_l2) & (inv_l2 > 0)):
             raise SpecError(f"{path}: {pre}radii out of range (1/r² must be finite and non-zero)")
         radii.append(r)
+        rpy = _number_list(path, pre + "rpy", ell.get("rpy", [0.0, 0.0, 0.0]), 3)
+        if task_dim == 2 and np.any(rpy[:2] != 0.0):
+            raise SpecError(f"{path}: {pre}rpy: a planar robot's ellipsoid turns about z only")
+        rpys.append(rpy)
         mass = get("mass", (int, float), ell, pre)
         if not (np.isfinite(mass) and 0 < mass <= SPEC_MAX_MAGNITUDE):  # type: ignore[operator]
             raise SpecError(f"{path}: {pre}mass must be within (0, {SPEC_MAX_MAGNITUDE:g}]")
@@ -408,4 +430,5 @@ def load_robot(name_or_path: str | Path) -> Robot:
         ell_origin=np.array(origins),
         ell_radii=np.array(radii),
         mass=np.array(masses),
+        ell_rpy=np.array(rpys) if np.any(np.array(rpys) != 0.0) else None,
     )
