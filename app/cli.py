@@ -140,6 +140,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         write_plots(doc, out)
     s = summarize(sim.log, scenario.dt)
     reached = f"goal at step {s['steps_to_goal']}" if s["reached_goal"] else "goal NOT reached"
+    if s.get("status") == "stuck":
+        reached += f" (stuck from step {s['stuck_step']}: nothing blocks it)"
+    if s.get("joint_goal_step") is not None:
+        reached += f", joint-space attraction from step {s['joint_goal_step']}"
     print(
         f"{scenario.name} {args.formulation.upper()} c{sim.config.safety.candidate}: {reached}, "
         f"max SI {s['max_si']:.4f}, max |jerk| {s['max_abs_jerk']:.0f} rad/s³, replan median "

@@ -59,7 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "urdf",
-        help="URDF file, or package://example-robot-data/robots/... (pip install 'ellipsafe[robots]')",
+        help="URDF file, or package://example-robot-data/robots/... "
+        "(pip install 'ellipsafe[robots]')",
     )
     p.add_argument("--out", required=True, help="spec file to write, e.g. robots/ur10.toml")
     p.add_argument("--name", help="robot name (default: the file name of --out)")

@@ -16,6 +16,7 @@ One replan (section 4.5):
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -30,11 +31,19 @@ from planner.safety import SafetyParams, SafetyTerms, evaluate
 
 @dataclass(frozen=True)
 class Goal:
-    """Goal of J_p (4.11): position x_g and the unit normal / sliding axes of the goal frame."""
+    """Goal of J_p (4.11): position x_g and the unit normal / sliding axes of the goal frame;
+    ``q`` the goal configuration the scenario stores (its IK solution), for the joint-space
+    attraction that takes over when the task-space error stalls."""
 
     pos: np.ndarray
     normal: np.ndarray
     sliding: np.ndarray
+    q: np.ndarray | None = None
+
+
+#: k_q = k_p · JOINT_GOAL_LEVER² of the joint-space attraction k_q‖q_(N) − q_goal‖²: a radian
+#: of joint error costs as much as this many metres of end-effector error (a typical lever arm)
+JOINT_GOAL_LEVER = 0.3
 
 
 @dataclass(frozen=True)
@@ -315,10 +324,30 @@ class DecisionMaker:
         soft.compile()
         return soft
 
+    def attract_joint_goal(self, on: bool = True) -> bool:
+        """Add (or remove) the joint-space attraction k_q‖q_(N) − q_goal‖² to the objective.
+
+        The task-space cost (4.11) has local minima, e.g. with joints on their limits; the goal
+        configuration then leads out of them (both terms vanish there). The QP is rebuilt with
+        the term, so runs that never stall keep the dissertation's objective exactly. Returns
+        False when the goal has no configuration.
+        """
+        if self.goal.q is None:
+            return False
+        w = self.config.weights
+        k_q = w.k_p * JOINT_GOAL_LEVER**2 if on else 0.0
+        if w.k_q == k_q:
+            return True
+        self.config = dataclasses.replace(self.config, weights=dataclasses.replace(w, k_q=k_q))
+        self.qp = self._build(*self._capacity)
+        self._soft = self._build_soft(*self._capacity)
+        return True
+
     def reset(self) -> None:
         """Forget the previous plan, the QPS selection and the solvers' history: the next run
         repeats the one a new DecisionMaker would make (a grown QPS block is rebuilt at its
         initial size)."""
+        self.attract_joint_goal(False)
         if self._capacity != self._initial_capacity:
             self._capacity = self._initial_capacity
             self.qp = self._build(*self._capacity)
@@ -360,6 +389,8 @@ class DecisionMaker:
             return np.concatenate(list(jac[1:]), axis=1)
 
         p["a_pe"].save_value(np.asarray(ee.pos[0] + dt * ee.jac[0] @ qd0 - g.pos, dtype=float))
+        if "q_goal" in p:  # the joint-space attraction, while it is on
+            p["q_goal"].save_value(np.asarray(g.q, dtype=float))
         p["B_pe"].save_value(np.asarray(blocks(ee.jac), dtype=float))
         if "a_pn" in p:
             p["a_pn"].save_value(

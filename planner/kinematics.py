@@ -3,8 +3,9 @@
 The URDF is parsed once (yourdfpy) into a chain of revolute joints with the fixed transforms
 between them collapsed: fixed joints, and *held* joints (prismatic joints such as a gripper's
 fingers, or any joint the spec names in ``hold``) that stay at one value and so become fixed
-transforms too (a ``<mimic>`` joint follows the held joint it mimics); every function below then works on numpy arrays with any leading batch
-shape ``(...)``, e.g. a whole planning horizon of configurations in one call.
+transforms too (a ``<mimic>`` joint follows the held joint it mimics). Every function below then
+works on numpy arrays with any leading batch shape ``(...)``, e.g. a whole planning horizon of
+configurations in one call.
 
 Conventions:
   * ``q`` has shape ``(..., n)``, n = number of actuated joints in chain order.

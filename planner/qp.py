@@ -141,6 +141,10 @@ class QPWeights:
     k_pns: float
     k_u: float
     k_v: float = 0.0
+    #: k_q‖q_(N) − q_goal‖², the joint-space attraction to the scenario's goal configuration
+    #: (not in (4.10a)): 0 (absent) unless the planner finds the task-space error stalled
+    #: (:meth:`planner.decision.DecisionMaker.attract_joint_goal`).
+    k_q: float = 0.0
 
 
 class QPProblem:
@@ -230,6 +234,9 @@ class QPProblem:
         cost += (weights.k_u / dt**2) * jerk  # + the constant ‖Δt u_(−1)‖², left out
         if weights.k_v > 0:
             cost += weights.k_v * cp.sum_squares(z[N - 1, n:])
+        if weights.k_q > 0:
+            p["q_goal"] = cp.Parameter(n, name="q_goal")
+            cost += weights.k_q * cp.sum_squares(z[N - 1, :n] - p["q_goal"])
 
         # Parameter blocks per step (fast to canonicalise): G_k z_(k) = [Gq_k q_(k); Gz_k z_(k)]
         # with Gq_k (q_only × n) for the rows on q alone and Gz_k ((capacity − q_only) × 2n).

@@ -23,6 +23,40 @@ from planner.scenario import Scenario
 
 GOAL_TOL = 0.01  # m: end-effector within 1 cm of the goal ...
 REST_TOL = 0.01  # rad/s: ... with every joint speed below this ("at rest")
+# Stalls: no 1 mm of progress towards the goal for STALL_STEPS control steps, short of the goal.
+STALL_STEPS = 100
+STALL_PROGRESS = 1e-3  # m
+STALL_PROGRESS_Q = 1e-2  # rad (‖q − q_goal‖, once the joint-space attraction is on)
+# A stall while the true SI came above this fraction of S_a is a robot waiting for an agent
+# ("blocked"); below it nothing blocks the robot: the first such stall switches on the
+# joint-space attraction to the goal configuration, a second one is reported as ``stuck``.
+BLOCKED_SI_FRACTION = 0.5
+
+
+@dataclass
+class StallMonitor:
+    """Progress of the end-effector towards the goal (see STALL_STEPS)."""
+
+    best: float = float("inf")  # closest distance to the goal so far (m), since the last reset
+    best_q: float = float("inf")  # closest ‖q − q_goal‖ (rad), since the attraction is on
+    since: int = 0  # step of the last progress
+    max_si: float = 0.0  # largest true SI since then
+    joint_goal_step: int | None = None  # when the joint-space attraction was switched on
+    stuck_step: int | None = None  # when the robot was found stuck (nothing blocking it)
+
+    def update(self, step: int, dist: float, qdist: float, si: float) -> bool:
+        """Record one step; True when the robot has stalled short of the goal."""
+        moving_q = self.joint_goal_step is not None and qdist < self.best_q - STALL_PROGRESS_Q
+        if dist < self.best - STALL_PROGRESS or moving_q:
+            self.best, self.since, self.max_si = min(dist, self.best), step, si
+            if self.joint_goal_step is not None:
+                self.best_q = min(qdist, self.best_q)
+            return False
+        self.max_si = max(self.max_si, si)
+        return dist > GOAL_TOL and step - self.since >= STALL_STEPS
+
+    def restart(self, step: int, dist: float, qdist: float) -> None:
+        self.best, self.best_q, self.since, self.max_si = dist, qdist, step, 0.0
 
 
 @dataclass(frozen=True)
@@ -71,6 +105,7 @@ class RunLog:
     steps: list[StepRecord] = field(default_factory=list)
     replans: list[dict[str, Any]] = field(default_factory=list)
     steps_to_goal: int | None = None
+    stall: StallMonitor = field(default_factory=StallMonitor)
 
 
 def planner_config(scenario: Scenario, options: RunOptions) -> PlannerConfig:
@@ -99,7 +134,7 @@ def planner_config(scenario: Scenario, options: RunOptions) -> PlannerConfig:
 
 def make_decision_maker(scenario: Scenario, config: PlannerConfig) -> Any:
     """The decision-making block for the chosen formulation."""
-    goal = Goal(scenario.goal_pos, scenario.goal_normal, scenario.goal_sliding)
+    goal = Goal(scenario.goal_pos, scenario.goal_normal, scenario.goal_sliding, scenario.q_goal)
     if config.formulation == "nlp":
         from planner.nlp import NLPDecisionMaker
 
@@ -278,10 +313,29 @@ class Simulation:
         self.log.steps.append(rec)
         if self.log.steps_to_goal is None and self.at_goal(self.z):
             self.log.steps_to_goal = self.step_index
+        if self.log.steps_to_goal is None:
+            qdist = float(np.linalg.norm(self.z[:n] - self.scenario.q_goal))
+            self._watch_stall(float(np.linalg.norm(ee - self.scenario.goal_pos)), qdist, si)
         self.z = rollout(self.z, u[None], self.config.dt)[0]
         self.u_prev = u
         self.step_index += 1
         return rec
+
+    def _watch_stall(self, dist: float, qdist: float, si: float) -> None:
+        """A stall with nothing blocking the robot switches the joint-space attraction on (the
+        task-space cost (4.11) has local minima, e.g. on joint limits); a second one, or one
+        without a goal configuration to attract to, marks the run ``stuck``."""
+        mon, k = self.log.stall, self.step_index
+        if not mon.update(k, dist, qdist, si):
+            return
+        if mon.max_si >= BLOCKED_SI_FRACTION * self.config.safety.S_a:
+            return  # waiting for an agent: not stuck
+        attract = getattr(self.decision, "attract_joint_goal", None)
+        if mon.joint_goal_step is None and attract is not None and attract(True):
+            mon.joint_goal_step = k
+        else:
+            mon.stuck_step = k  # the latest stall
+        mon.restart(k, dist, qdist)
 
     def at_goal(self, z: np.ndarray) -> bool:
         n = self.robot.n
@@ -310,9 +364,19 @@ def summarize(log: RunLog, dt: float) -> dict[str, Any]:
     qdd = np.array([s.qdd for s in log.steps])
     jerk = np.diff(qdd, axis=0) / dt if len(qdd) > 1 else np.zeros((0,))
     times = np.array([r["time_s"] for r in log.replans]) if log.replans else np.zeros(1)
+    stall = log.stall
+    if log.steps_to_goal is not None:
+        status = "reached"
+    elif stall.stuck_step is not None and stall.since == stall.stuck_step:
+        status = "stuck"  # stalled short of the goal with nothing blocking it
+    else:
+        status = "not_reached"
     return {
+        "status": status,
         "reached_goal": log.steps_to_goal is not None,
         "steps_to_goal": log.steps_to_goal,
+        "joint_goal_step": stall.joint_goal_step,
+        "stuck_step": stall.stuck_step,
         "max_si": float(max((s.si for s in log.steps), default=0.0)),
         "max_abs_jerk": float(np.abs(jerk).max()) if jerk.size else 0.0,
         "replan_time_median_s": float(np.median(times)),

@@ -205,6 +205,7 @@ def master_block(
     ramp: float,
     dwell: float,
     comment: str,
+    note: str = "the same model as the slave",
 ) -> str:
     rot = base_rotation(robot.task_dim, yaw)
     local = (np.asarray(waypoints[0], float) - base) @ rot
@@ -212,7 +213,7 @@ def master_block(
     return (
         f"\n{comment}[agents]\n"
         + kv("kind", "robot")
-        + kv("robot", robot.name, "the same model as the slave")
+        + kv("robot", robot.name, note)
         + kv("base_position", base)
         + kv("base_yaw", yaw, "rotation of the master's base about world z (rad)")
         + kv("waypoints", waypoints, "end-effector S_m, E_m (world)")
@@ -316,12 +317,14 @@ HUMAN_ELLIPSOIDS += [
 FIST_RADII = [0.05, 0.05, 0.045]
 
 
-def reach_dofs(skeleton: Skeleton) -> np.ndarray:
-    """Arm angles of the reaching posture putting both fist centres at FIST_TARGETS."""
+def reach_dofs(skeleton: Skeleton, targets: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """Arm angles of the reaching posture putting both fist centres at ``targets`` (default
+    FIST_TARGETS)."""
+    targets = FIST_TARGETS if targets is None else targets
 
     def residual(x: np.ndarray) -> np.ndarray:
         j = skeleton.joints(np.concatenate([[REACH_LEAN], x]))
-        res = [j[f"{s}_fist"] - FIST_TARGETS[s] for s in ("left", "right")]
+        res = [j[f"{s}_fist"] - targets[s] for s in ("left", "right")]
         return np.concatenate([*res, 1e-4 * (x - REST_DOFS[1:])])
 
     sol = least_squares(residual, np.array([0.8, 0.0, 0.8, 0.8, 0.0, 0.8]), xtol=1e-14)
@@ -350,19 +353,27 @@ def itri_hrc() -> str:
     block, _ = pose_block("goal", robot, ITRI_E, None, n, s, "E: approach straight down")
     text += block
     text += "\n[noise]\n" + kv("sigma", 0.0, "measurement noise std (m); 0: exact sensing")
-    skeleton = Skeleton(SKELETON_PELVIS, SKELETON_FACING, SKELETON_DIMS)
-    reach = reach_dofs(skeleton)
+    return text + worker_block(SKELETON_PELVIS, FIST_TARGETS)
+
+
+def worker_block(pelvis: np.ndarray, targets: dict[str, np.ndarray], where: str = "") -> str:
+    """The keyframed worker of itri_hrc with its pelvis at ``pelvis``, reaching to ``targets``."""
+    skeleton = Skeleton(pelvis, SKELETON_FACING, SKELETON_DIMS)
+    reach = reach_dofs(skeleton, targets)
     rest_j = skeleton.joints(REST_DOFS)
-    text += (
+    text = (
         "\n# The CMU motion capture data are not available: a skeleton (segment lengths of an\n"
         "# adult of ~1.75 m) is keyframed instead. It stands facing -x (its left is -y) on a\n"
         "# floor 0.94 m below the pelvis, rests, leans forward 26 deg reaching with both fists\n"
         "# to the farthest positions of Fig. 2.11, holds and returns (minimum-jerk segments\n"
         "# between keyframes). 20 ellipsoids: 3 per leg, 5 per arm, 3 torso, 1 head; the long\n"
         "# radius of each is half its bone's length (the fists: spheres at the fist centres).\n"
-        "[agents]\n" + kv("kind", "human") + kv("model", "skeleton")
+        + where
+        + "[agents]\n"
+        + kv("kind", "human")
+        + kv("model", "skeleton")
     )
-    text += "\n[agents.skeleton]\n" + kv("pelvis", SKELETON_PELVIS)
+    text += "\n[agents.skeleton]\n" + kv("pelvis", np.asarray(pelvis, float))
     text += kv("facing", SKELETON_FACING, "heading of the worker's forward axis (rad)")
     for key, value in SKELETON_DIMS.items():
         text += kv(key, value)
@@ -439,11 +450,129 @@ def itri_rrc() -> str:
     return text
 
 
+# --------------------------------------------------------------------------------------------
+# 5. Real arms of example-robot-data (robots/panda.toml, ur5.toml, xarm7.toml; fit-robot specs)
+# --------------------------------------------------------------------------------------------
+#
+# Each arm gets itri_hrc's task and worker, mapped by one documented rule:
+# * positions: x_arm = r·x_ITRI + (0, 0, h), with h the height of the arm's joint-2 origin above
+#   its base (the ITRI base frame sits at its shoulder) and r = reach_arm / reach_ITRI, reach the
+#   largest shoulder-to-end-effector distance over 4000 seeded random configurations;
+# * the worker keeps its pose relative to the goal E (pelvis and fist targets shifted with E, not
+#   scaled: a person does not grow with the robot), 0.94 m above its floor as in itri_hrc;
+# * start/goal orientations as in itri_hrc (S 45 deg down, E straight down); IK stored;
+# * Table 5.3 scaled: k_po = |S - E|^2 (the thesis's rule), k_p = 20 N / k_po; k_msi from the
+#   link speeds: k_msi = 25 (P_ITRI / P_arm)^2, P the median over 500 seeded configurations of
+#   the largest link-origin momentum M_j |J_j qd_max| at the velocity limits, so that the same
+#   share of an arm's typical momentum is allowed at DSI = 1 (M_j from the URDF inertials).
+
+ARM_SAMPLES = 4000
+
+
+def _arm_measures(rb: Robot) -> tuple[float, float, float]:
+    """Reach, shoulder height and typical momentum P of the rule above."""
+    shoulder = rb.chain.joint_frames(np.zeros(rb.n))[1][:3, 3]
+    rng = np.random.default_rng(0)
+    lo, hi = np.maximum(rb.q_lower, -np.pi), np.minimum(rb.q_upper, np.pi)
+    q = rng.uniform(lo, hi, (ARM_SAMPLES, rb.n))
+    reach = float(np.linalg.norm(rb.end_effector(q).pos - shoulder, axis=1).max())
+    st = rb.link_state(q[:500], np.broadcast_to(rb.qd_limit, (500, rb.n)))
+    mom = float(np.median((np.linalg.norm(st.vel, axis=-1) * rb.mass).max(axis=1)))
+    return reach, float(shoulder[2]), mom
+
+
+def arm_scale(robot: Robot) -> tuple[float, float, float]:
+    """(r, h, k_msi) of the rule above."""
+    reach_i, _, mom_i = _arm_measures(load_robot("itri_7dof"))
+    reach, h, mom = _arm_measures(robot)
+    return reach / reach_i, h, 25.0 * (mom_i / mom) ** 2
+
+
+def arm_task(robot: Robot) -> tuple[str, np.ndarray, np.ndarray, float, float]:
+    """[params], [start], [goal] and [noise] of an arm by the rule above; S, E and (r, h)."""
+    r, h, k_msi = arm_scale(robot)
+    lift = np.array([0.0, 0.0, h])
+    start, goal = np.round(r * ITRI_S + lift, 4), np.round(r * ITRI_E + lift, 4)
+    k_po = round(float(np.sum((start - goal) ** 2)), 6)
+    table = f"Table 5.3 scaled (make_scenarios.py, section 5): r = {r:.4f}, h = {h:.4f} m"
+    text = params_block(factor=20.0, k_po=k_po, k_pns=0.04, table=table)
+    text = text.replace(
+        "k_msi = 25.0  # 1/S_am: 0.2 m/s of momentum allowed at DSI = 1",
+        f"k_msi = {k_msi:.6g}  # 25 (P_ITRI / P_arm)^2: the ITRI's share of momentum at DSI = 1",
+    )
+    n, s = ITRI_START_AXES
+    block, _ = pose_block("start", robot, start, None, n, s, "S: approach 45 deg down")
+    text += block
+    n, s = ITRI_GOAL_AXES
+    block, _ = pose_block("goal", robot, goal, None, n, s, "E: approach straight down")
+    text += block
+    text += "\n[noise]\n" + kv("sigma", 0.0, "measurement noise std (m); 0: exact sensing")
+    return text, start, goal, r, h
+
+
+def arm_hrc(arm: str, label: str) -> str:
+    robot = load_robot(arm)
+    task, start, goal, _, _ = arm_task(robot)
+    text = header(
+        f"{arm}_hrc",
+        f"{label} (example-robot-data, fitted ellipsoids) next to itri_hrc's worker: the "
+        f"end-effector goes from S {tuple(start.tolist())} to E {tuple(goal.tolist())} "
+        "(itri_hrc's S and E mapped by the arm's reach and shoulder height) while the worker, "
+        "standing beside E, leans forward and reaches toward E with both fists, then returns.",
+        arm,
+        Tc=3,
+        N=12,
+        max_steps=1000,
+    )
+    shift = goal - ITRI_E
+    targets = {k: v + shift for k, v in FIST_TARGETS.items()}
+    where = (
+        "# Placed beside E: itri_hrc's pelvis and fist targets shifted by E - E_ITRI = "
+        f"{np.round(shift, 4).tolist()}.\n"
+    )
+    return text + task + worker_block(np.round(SKELETON_PELVIS + shift, 6), targets, where)
+
+
+def panda_ur5_rrc() -> str:
+    """A UR5 master beside a Panda slave: itri_rrc mapped by the Panda's rule."""
+    robot = load_robot("panda")
+    master = load_robot("ur5")
+    task, start, goal, r, h = arm_task(robot)
+    text = header(
+        "panda_ur5_rrc",
+        "A Franka Panda slave and a UR5 master (example-robot-data, fitted ellipsoids): the "
+        f"Panda goes from S {tuple(start.tolist())} to E {tuple(goal.tolist())}; the UR5 (base "
+        "beside it) moves its end-effector across the Panda's workspace and back: itri_rrc's "
+        "master route mapped by the Panda's reach and shoulder height.",
+        "panda",
+        Tc=1,
+        N=12,
+        max_steps=1000,
+    )
+    lift = np.array([0.0, 0.0, h])
+    base = np.round(r * ITRI_MASTER_BASE, 4)
+    route = ([0.9, 0.4, 0.15], [0.15, 0.2, 0.1])
+    waypoints = [np.round(r * np.array(p) + lift, 4).tolist() for p in route]
+    text += task
+    text += master_block(
+        master, base, ITRI_MASTER_YAW, waypoints, None, 0.583, 0.3, 0.0,
+        "# itri_rrc's master base and route, mapped like S and E; the UR5's base is turned by\n"
+        "# +90 deg about z like itri_rrc's master. Its joints follow the straight end-effector\n"
+        "# path by resolved-rate (minimum-norm) IK; the orientation is free.\n",
+        note="the master's own model (fitted spec)",
+    )  # fmt: skip
+    return text
+
+
 SCENARIOS = {
     "two_link_hrc": two_link_hrc,
     "two_link_rrc": two_link_rrc,
     "itri_hrc": itri_hrc,
     "itri_rrc": itri_rrc,
+    "panda_hrc": lambda: arm_hrc("panda", "Franka Emika Panda"),
+    "ur5_hrc": lambda: arm_hrc("ur5", "Universal Robots UR5"),
+    "xarm7_hrc": lambda: arm_hrc("xarm7", "UFACTORY xArm7"),
+    "panda_ur5_rrc": panda_ur5_rrc,
 }
 
 

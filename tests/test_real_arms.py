@@ -187,10 +187,12 @@ def test_fit_of_primitives_encloses_the_solids(tmp_path: Path) -> None:
         """<robot name="prim">
   <link name="base"/>
   <link name="a">
-    <collision><origin xyz="0 0 0.2" rpy="0.3 0 0"/><geometry><cylinder radius="0.05" length="0.3"/></geometry></collision>
+    <collision><origin xyz="0 0 0.2" rpy="0.3 0 0"/>
+      <geometry><cylinder radius="0.05" length="0.3"/></geometry></collision>
     <collision><origin xyz="0.1 0 0.4"/><geometry><sphere radius="0.07"/></geometry></collision>
     <collision><origin xyz="0 0.05 0"/><geometry><box size="0.1 0.08 0.06"/></geometry></collision>
-    <inertial><mass value="2.5"/><inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial>
+    <inertial><mass value="2.5"/>
+      <inertia ixx="1" ixy="0" ixz="0" iyy="1" iyz="0" izz="1"/></inertial>
   </link>
   <joint name="j" type="revolute"><parent link="base"/><child link="a"/><axis xyz="0 0 1"/>
     <limit lower="-1" upper="1" velocity="1" effort="1"/></joint>
@@ -219,8 +221,8 @@ def test_rotated_ellipsoid_gradients_match_central_differences(tmp_path: Path) -
     turned = turned.replace(
         "radii = [0.10, 0.10, 0.20]", "radii = [0.06, 0.10, 0.20]\nrpy = [1.2, 0.5, -0.2]"
     )
-    turned = turned.replace('urdf = "itri_7dof.urdf"',
-                            f'urdf = "{Path(__file__).parent.parent / "robots" / "itri_7dof.urdf"}"')  # fmt: skip
+    itri_urdf = Path(__file__).parent.parent / "robots" / "itri_7dof.urdf"
+    turned = turned.replace('urdf = "itri_7dof.urdf"', f'urdf = "{itri_urdf}"')
     spec = tmp_path / "itri_turned.toml"
     spec.write_text(turned)
     robot = load_robot(spec)
