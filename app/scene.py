@@ -157,10 +157,27 @@ def polyline(points: np.ndarray, count: int) -> np.ndarray:
     return np.stack([pts[:-1], pts[1:]], axis=1)
 
 
-def _joint_order(urdf: ViserUrdf, names: tuple[str, ...]) -> np.ndarray:
-    """Index map from the chain's joint order to the URDF's actuated joints."""
-    order = urdf.get_actuated_joint_names()
-    return np.array([names.index(n) for n in order], dtype=int)
+def _joint_order(urdf: ViserUrdf, chain: Any) -> np.ndarray:
+    """Index map from (planned joints in chain order, then held joints) to the URDF's actuated
+    joints (a real arm's gripper fingers are held, not planned: see :func:`_urdf_cfg`)."""
+    names = [*chain.joint_names, *(name for name, _ in chain.held)]
+    return np.array([names.index(n) for n in urdf.get_actuated_joint_names()], dtype=int)
+
+
+def _urdf_cfg(chain: Any, q: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """The URDF configuration of planned joints ``q`` (held joints at their values)."""
+    return np.concatenate([np.asarray(q, float), [v for _, v in chain.held]])[order]
+
+
+def _load_urdf(robot: Any) -> Any:
+    """The robot's URDF with its meshes, ``package://`` references resolved (example-robot-data)."""
+    import yourdfpy
+
+    from planner.urdf_packages import filename_handler
+
+    return yourdfpy.URDF.load(
+        str(robot.urdf_path), filename_handler=filename_handler(robot.urdf_path)
+    )
 
 
 class SceneView:
@@ -190,9 +207,9 @@ class SceneView:
             self._add(scene.add_frame(group, show_axes=False))
         # planning robot
         self._add(scene.add_frame("/robot", show_axes=False))
-        self.urdf = ViserUrdf(server, self.robot.urdf_path, root_node_name="/robot")
-        self._order = _joint_order(self.urdf, self.robot.chain.joint_names)
-        self.urdf.update_cfg(np.asarray(scenario.q_start)[self._order])
+        self.urdf = ViserUrdf(server, _load_urdf(self.robot), root_node_name="/robot")
+        self._order = _joint_order(self.urdf, self.robot.chain)
+        self.urdf.update_cfg(_urdf_cfg(self.robot.chain, scenario.q_start, self._order))
         # master robot (robot–robot scenarios)
         self.master_urdf: ViserUrdf | None = None
         if agents.kind == "robot":
@@ -206,9 +223,10 @@ class SceneView:
                 )
             )
             self.master_urdf = ViserUrdf(
-                server, master.urdf_path, root_node_name="/master", mesh_color_override=MASTER_COLOR
-            )
-            self._master_order = _joint_order(self.master_urdf, master.chain.joint_names)
+                server, _load_urdf(master), root_node_name="/master",
+                mesh_color_override=MASTER_COLOR,
+            )  # fmt: skip
+            self._master_order = _joint_order(self.master_urdf, master.chain)
         self._build_link_ellipsoids()
         self._build_agents()
         self._build_handles(on_drag)
@@ -414,9 +432,10 @@ class SceneView:
 
     def update(self, frame: Frame) -> None:
         """Move every node to ``frame`` (call inside ``server.atomic()``)."""
-        self.urdf.update_cfg(np.asarray(frame.q)[self._order])
+        self.urdf.update_cfg(_urdf_cfg(self.robot.chain, frame.q, self._order))
         if self.master_urdf is not None and frame.master_q is not None:
-            self.master_urdf.update_cfg(np.asarray(frame.master_q)[self._master_order])
+            master = self.agents.robot
+            self.master_urdf.update_cfg(_urdf_cfg(master.chain, frame.master_q, self._master_order))
         link_q = wxyz(frame.link_rotations)
         link_p = lift(frame.link_centers)
         for j, node in enumerate(self.link_frames):

@@ -255,3 +255,68 @@ def test_rotated_ellipsoid_gradients_match_central_differences(tmp_path: Path) -
         assert not np.allclose(
             evaluate(plain, plain.link_state(q, qd), centers, P, vel, params).d2[:, :2], t.d2[:, :2]
         )
+
+
+ARM_SCENARIOS = ("panda_hrc", "ur5_hrc", "xarm7_hrc", "panda_ur5_rrc")
+
+
+@pytest.mark.parametrize("name", ARM_SCENARIOS)
+def test_arm_scenarios_store_their_ik_and_follow_the_scaling_rule(name: str) -> None:
+    """Stored start/goal configurations within the limits reproduce the stored poses; k_po is
+    the squared S–E distance; both configurations are clear of the agents at rest (d² ≥ 1.5)."""
+    from planner.geometry import ellipsoid_distance_sq
+    from planner.scenario import load_scenario
+
+    scn = load_scenario(name)
+    robot = scn.robot
+    assert robot.name == name.split("_")[0]
+    for q, pos, normal in ((scn.q_start, scn.start_pos, scn.start_normal),
+                           (scn.q_goal, scn.goal_pos, scn.goal_normal)):  # fmt: skip
+        assert np.all(q >= robot.q_lower) and np.all(q <= robot.q_upper)
+        ee = robot.end_effector(q)
+        np.testing.assert_allclose(ee.pos, pos, atol=1e-6)
+        np.testing.assert_allclose(ee.rotation[:, 0], normal, atol=1e-6)
+        state = robot.link_state(q, np.zeros_like(q))
+        end = round(scn.agents.duration / scn.dt) + 10
+        for step in (0, end):
+            snap = scn.agents.snapshot(step)
+            d2 = ellipsoid_distance_sq(
+                state.center[:, None], state.Q[:, None], snap.centers[None], snap.matrices[None]
+            )
+            assert d2.min() >= 1.5
+    assert scn.params["k_po"] == pytest.approx(np.sum((scn.goal_pos - scn.start_pos) ** 2), 1e-5)
+
+
+@pytest.mark.slow
+def test_panda_avoids_the_worker_and_reaches_its_goal(tmp_path: Path) -> None:
+    """panda_hrc headless with QPS: the goal is reached, safe on ground truth, with no stall."""
+    from planner.scenario import load_scenario
+    from planner.simulation import RunOptions, Simulation, summarize
+
+    scn = load_scenario("panda_hrc")
+    sim = Simulation(scn, RunOptions(formulation="qps"))
+    summary = summarize(sim.run(), scn.dt)
+    assert summary["status"] == "reached"
+    assert summary["max_si"] <= scn.params["S_a"] + 1e-3
+    assert summary["fallbacks"] == 0
+
+
+def test_fit_robot_cli_on_an_arm_that_is_not_shipped(tmp_path: Path, capsys) -> None:
+    """``ellipsafe fit-robot`` on the UR10: a spec that loads, one ellipsoid per moving link
+    group, every vertex inside; bad arguments give one line and exit code 2."""
+    from app.cli import main
+
+    out = tmp_path / "ur10.toml"
+    urdf = "package://example-robot-data/robots/ur_description/urdf/ur10_robot.urdf"
+    assert main(["fit-robot", urdf, "--out", str(out)]) == 0
+    robot = load_robot(out)
+    assert robot.n == 6 and robot.n_ell == 6 and robot.ell_rpy is not None
+    assert "max level" in capsys.readouterr().out
+    assert main(["fit-robot", urdf, "--out", str(out)]) == 2  # exists: needs --force
+    assert "exists already" in capsys.readouterr().err
+    assert main(["fit-robot", str(tmp_path / "nope.urdf"), "--out", str(tmp_path / "x.toml")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "nope.urdf" in err
+    assert main(["fit-robot", urdf, "--out", str(tmp_path / "y.toml"), "--ee-link", "nope"]) == 2
+    assert "unknown link" in capsys.readouterr().err
+    assert not (tmp_path / "y.toml").exists()

@@ -13,6 +13,8 @@ from planner.paths import SCENARIOS_DIR
 from planner.scenario import Scenario, list_scenarios, load_scenario
 
 SCENARIOS = ["itri_hrc", "itri_rrc", "two_link_hrc", "two_link_rrc"]
+# the real arms' scenarios (example-robot-data): checked in tests/test_real_arms.py
+ARM_SCENARIOS = ["panda_hrc", "panda_ur5_rrc", "ur5_hrc", "xarm7_hrc"]
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +56,7 @@ def min_d2(scn: Scenario, q: np.ndarray, step: int) -> np.ndarray:
 
 
 def test_list_scenarios():
-    assert list_scenarios() == SCENARIOS
+    assert list_scenarios() == sorted(SCENARIOS + ARM_SCENARIOS)
 
 
 @pytest.mark.parametrize("name", SCENARIOS)
