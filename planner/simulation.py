@@ -23,9 +23,12 @@ from planner.scenario import Scenario
 
 GOAL_TOL = 0.01  # m: end-effector within 1 cm of the goal ...
 REST_TOL = 0.01  # rad/s: ... with every joint speed below this ("at rest")
-# Stalls: no 1 mm of progress towards the goal for STALL_STEPS control steps, short of the goal.
+# Stalls: for STALL_STEPS control steps the distance to the goal has not dropped by
+# max(STALL_PROGRESS, STALL_PROGRESS_REL × the distance) while the goal is not reached (short of
+# it, or within 1 cm but not at rest): a slow creep (2 mm per second at 5 cm) counts as a stall.
 STALL_STEPS = 100
 STALL_PROGRESS = 1e-3  # m
+STALL_PROGRESS_REL = 0.1
 STALL_PROGRESS_Q = 1e-2  # rad (‖q − q_goal‖, once the joint-space attraction is on)
 # A stall while the true SI came above this fraction of S_a is a robot waiting for an agent
 # ("blocked"); below it nothing blocks the robot: the first such stall switches on the
@@ -47,13 +50,15 @@ class StallMonitor:
     def update(self, step: int, dist: float, qdist: float, si: float) -> bool:
         """Record one step; True when the robot has stalled short of the goal."""
         moving_q = self.joint_goal_step is not None and qdist < self.best_q - STALL_PROGRESS_Q
-        if dist < self.best - STALL_PROGRESS or moving_q:
+        need = max(STALL_PROGRESS, STALL_PROGRESS_REL * self.best) if self.best < np.inf else 0.0
+        if dist < self.best - need or moving_q:
             self.best, self.since, self.max_si = min(dist, self.best), step, si
             if self.joint_goal_step is not None:
                 self.best_q = min(qdist, self.best_q)
             return False
         self.max_si = max(self.max_si, si)
-        return dist > GOAL_TOL and step - self.since >= STALL_STEPS
+        # called only while the goal is not reached: short of it, or within 1 cm but not at rest
+        return step - self.since >= STALL_STEPS
 
     def restart(self, step: int, dist: float, qdist: float) -> None:
         self.best, self.best_q, self.since, self.max_si = dist, qdist, step, 0.0

@@ -542,8 +542,8 @@ def panda_ur5_rrc() -> str:
         "panda_ur5_rrc",
         "A Franka Panda slave and a UR5 master (example-robot-data, fitted ellipsoids): the "
         f"Panda goes from S {tuple(start.tolist())} to E {tuple(goal.tolist())}; the UR5 (base "
-        "beside it) moves its end-effector across the Panda's workspace and back: itri_rrc's "
-        "master route mapped by the Panda's reach and shoulder height.",
+        "beside it) moves its end-effector from itri_rrc's S_m (mapped by the Panda's reach and "
+        "shoulder height) to 0.25 m above the Panda's E and back.",
         "panda",
         Tc=1,
         N=12,
@@ -551,12 +551,18 @@ def panda_ur5_rrc() -> str:
     )
     lift = np.array([0.0, 0.0, h])
     base = np.round(r * ITRI_MASTER_BASE, 4)
-    route = ([0.9, 0.4, 0.15], [0.15, 0.2, 0.1])
-    waypoints = [np.round(r * np.array(p) + lift, 4).tolist() for p in route]
+    # S_m is itri_rrc's, mapped; E_m is the Panda's E raised by 0.25 m. itri_rrc's E_m mapped
+    # (0.18, 0.24, 0.45) drives the UR5's forearm into the Panda's first link, which cannot give
+    # way (it only turns about z): the momentum rows became infeasible and the true SI reached
+    # 1.48 at 0.583 m/s (1.05 at 0.3 m/s); with E_m above E the slave waits instead.
+    waypoints = [
+        np.round(r * np.array([0.9, 0.4, 0.15]) + lift, 4).tolist(),
+        np.round(goal + [0.0, 0.0, 0.25], 4).tolist(),
+    ]
     text += task
     text += master_block(
         master, base, ITRI_MASTER_YAW, waypoints, None, 0.583, 0.3, 0.0,
-        "# itri_rrc's master base and route, mapped like S and E; the UR5's base is turned by\n"
+        "# itri_rrc's master base and S_m, mapped like S and E (E_m: 0.25 m above E); the UR5 is turned by\n"
         "# +90 deg about z like itri_rrc's master. Its joints follow the straight end-effector\n"
         "# path by resolved-rate (minimum-norm) IK; the orientation is free.\n",
         note="the master's own model (fitted spec)",
@@ -687,9 +693,13 @@ def planar_solvability(scn: Scenario, h: float = 0.04, step: float = 0.05) -> st
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="report only, write nothing")
+    ap.add_argument("--only", help="just this scenario (comma-separated names)")
     args = ap.parse_args()
     ok = True
+    only = set(args.only.split(",")) if args.only else set(SCENARIOS)
     for name, make in SCENARIOS.items():
+        if name not in only:
+            continue
         path = SCENARIOS_DIR / f"{name}.toml"
         if not args.check:
             path.write_text(make())

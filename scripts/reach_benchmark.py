@@ -10,8 +10,8 @@ inner 90 % of the joint limits (at most ±π), so the goal pose has an IK soluti
 (the goal configuration itself, stored as the scenario's goal ``q``); a pair is kept when the two
 end-effector positions are at least 0.2 m apart, both at least 0.05 m above the base, and both
 configurations keep d² ≥ 1 from the worker at rest (t = 0 and after its motion), so that the goal
-is reachable with and without the worker. "No agents" moves the worker 100 m away (the same
-problem sizes, nothing near).
+is reachable with and without the worker. "No agents" leaves one of the worker's ellipsoids at rest,
+100 m away.
 
 A run ends at the goal (1 cm, at rest) or after MAX_STEPS; its summary status is ``reached``,
 ``stuck`` (stalled short of the goal with nothing blocking it) or ``not_reached``. Writes
@@ -41,19 +41,22 @@ ARMS = tuple(BASE)
 FAR = np.array([100.0, 0.0, 0.0])
 
 
-class Shifted:
-    """The scenario's agents moved by a constant offset (everything else delegated)."""
+class FarAway:
+    """No agents near: one of the worker's ellipsoids, at rest, 100 m away (a QP of the size of
+    one agent ellipsoid, the smallest the planner builds)."""
 
-    def __init__(self, base: Any, offset: np.ndarray) -> None:
-        self.base, self.offset = base, offset
+    n_agents = 1
+
+    def __init__(self, base: Any) -> None:
+        self.base = base
 
     def __getattr__(self, key: str) -> Any:
         return getattr(self.base, key)
 
     def snapshot(self, step: int) -> Any:
-        s = self.base.snapshot(step)
+        s = self.base.snapshot(0)
         return type(s)(
-            centers=s.centers + self.offset, matrices=s.matrices, velocities=s.velocities
+            centers=s.centers[:1] + FAR, matrices=s.matrices[:1], velocities=0 * s.velocities[:1]
         )
 
 
@@ -106,7 +109,7 @@ def scenario_for(scn: Scenario, qs: np.ndarray, qg: np.ndarray, worker: bool) ->
         start_sliding=rot[0][:, 1],
         goal_normal=rot[1][:, 0],
         goal_sliding=rot[1][:, 1],
-        agents=scn.agents if worker else Shifted(scn.agents, FAR),
+        agents=scn.agents if worker else FarAway(scn.agents),
         max_steps=MAX_STEPS,
     )
 
@@ -149,7 +152,9 @@ def table(results: list[dict[str, Any]]) -> str:
     keys = sorted({(r["arm"], r["formulation"], r["agents"]) for r in results},
                   key=lambda t: (ARMS.index(t[0]), t[1], t[2]))  # fmt: skip
     for arm, form, agents in keys:
-        rs = [r for r in results if (r["arm"], r["formulation"], r["agents"]) == (arm, form, agents)]
+        rs = [
+            r for r in results if (r["arm"], r["formulation"], r["agents"]) == (arm, form, agents)
+        ]
         n = len(rs)
         reached = sum(r["status"] == "reached" for r in rs)
         stuck = sum(r["status"] == "stuck" for r in rs)
