@@ -557,14 +557,15 @@ def panda_ur5_rrc() -> str:
     # 1.48 at 0.583 m/s (1.05 at 0.3 m/s); with E_m above E the slave waits instead.
     waypoints = [
         np.round(r * np.array([0.9, 0.4, 0.15]) + lift, 4).tolist(),
-        np.round(goal + [0.0, 0.0, 0.25], 4).tolist(),
+        np.round(goal + np.array([0.0, 0.0, 0.25]), 4).tolist(),
     ]
     text += task
     text += master_block(
         master, base, ITRI_MASTER_YAW, waypoints, None, 0.583, 0.3, 0.0,
-        "# itri_rrc's master base and S_m, mapped like S and E (E_m: 0.25 m above E); the UR5 is turned by\n"
-        "# +90 deg about z like itri_rrc's master. Its joints follow the straight end-effector\n"
-        "# path by resolved-rate (minimum-norm) IK; the orientation is free.\n",
+        "# itri_rrc's master base and S_m, mapped like S and E (E_m: 0.25 m above E); the UR5's\n"
+        "# base is turned by +90 deg about z like itri_rrc's master. Its joints follow the\n"
+        "# straight end-effector path by resolved-rate (minimum-norm) IK; the orientation is\n"
+        "# free.\n",
         note="the master's own model (fitted spec)",
     )  # fmt: skip
     return text
