@@ -209,6 +209,9 @@ class Simulation:
         self.options = options
         self.config = planner_config(self.scenario, options)
         self.decision = make_decision_maker(self.scenario, self.config)
+        attract = getattr(self.decision, "attract_joint_goal", None)
+        if self.log.stall.joint_goal_step is not None and attract is not None:
+            attract(True)  # the attraction this run switched on stays on
 
     @property
     def t(self) -> float:
