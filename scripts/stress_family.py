@@ -35,11 +35,13 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one core per worker process
 
 import argparse  # noqa: E402
+import itertools  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import multiprocessing  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from collections import Counter  # noqa: E402
 from collections.abc import Iterable  # noqa: E402
 from dataclasses import dataclass, field, replace  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -66,12 +68,12 @@ MODES = ("set", "point")
 #: Control steps a run gets after the agents' last keyframe when the goal is free at the end
 #: (the shipped runs need 20–100) and when it is not (safety is still measured).
 BUDGET_FREE = 300
-BUDGET_BLOCKED = 100
+BUDGET_BLOCKED = 60
 SPEED_AT_BOUND = 0.97  # the fastest speed factor u: 3 % below the bounds (discretisation)
 MAX_REPAIRS = 6
 REPAIR_SLOWDOWN = 1.15
 #: Longest hold of a parked hand / a stop (s).
-MAX_HOLD = 2.5
+MAX_HOLD = 2.0
 
 # --------------------------------------------------------------------------------------------
 # TOML writing (the standard library only reads TOML)
@@ -232,7 +234,7 @@ def _human_plan(
     (``goal``, ``start``, ``deep``) computed by the family.
     """
     u = _speed_factor
-    delay = _holds(rng, 0.0, 0.8)
+    delay = _holds(rng, 0.0, 0.5)
     notes: dict[str, Any] = {"delay": delay}
     moves: list[tuple[np.ndarray, float, float]] = []
     if kind == "stop":  # reach fast, stop abruptly part-way, hold, then go on/back/stay
@@ -385,7 +387,9 @@ def itri_hrc_variant(rng: np.random.Generator, kind: str) -> tuple[dict, dict]:
         c, rot, _ = m2.pose(t)
         return _points(c, rot, agents.radii)
 
-    times, values = _keyframes_of(plan, lambda a, b_: _segment_min_time(sample, a, b_, (vmax, amax)))
+    times, values = _keyframes_of(
+        plan, lambda a, b_: _segment_min_time(sample, a, b_, (vmax, amax))
+    )
     new = {"time": [float(t) for t in times]}
     for j, d in enumerate(SKELETON_DOFS):
         if d in dofs or np.any(values[:, j] != 0):
@@ -420,7 +424,7 @@ def two_link_rrc_variant(rng: np.random.Generator, kind: str) -> tuple[dict, dic
         ag["dwell"] = round(float(rng.uniform(1.0, MAX_HOLD)), 3)
     elif kind == "sweep_cycles":
         ag["cycles"] = 2
-        ag["dwell"] = round(float(rng.uniform(0.0, 0.5)), 3)
+        ag["dwell"] = round(float(rng.uniform(0.0, 0.3)), 3)
     elif kind == "speed":
         ag["max_speed"] = round(float(rng.uniform(0.4, 1.0)), 3)
         ag["ramp_time"] = round(float(rng.uniform(0.1, 0.3)), 3)
@@ -510,9 +514,7 @@ def goal_si_at_end(scenario: Scenario) -> float:
 
 
 def run_steps(scenario: Scenario, free: bool) -> int:
-    return int(math.ceil(end_time(scenario) / scenario.dt)) + (
-        BUDGET_FREE if free else BUDGET_BLOCKED
-    )
+    return math.ceil(end_time(scenario) / scenario.dt) + (BUDGET_FREE if free else BUDGET_BLOCKED)
 
 
 MAKERS = {
@@ -523,7 +525,7 @@ MAKERS = {
 
 
 def family_counts(n: int) -> dict[str, int]:
-    counts = [int(round(n * s)) for s in FAMILY_SHARE]
+    counts = [round(n * s) for s in FAMILY_SHARE]
     counts[0] += n - sum(counts)
     return dict(zip(FAMILIES, counts, strict=True))
 
@@ -580,6 +582,25 @@ def make_variant(
     return None, f"outside its bounds after {MAX_REPAIRS} repairs"
 
 
+def load_generated(folder: Path) -> list[Generated]:
+    """The variants an earlier batch wrote to ``folder`` (to resume it without regenerating):
+    family, kind and index from the name, notes from the header line."""
+    items = []
+    for path in sorted(folder.glob("*.toml")):
+        header = path.read_text(encoding="utf-8").split("\n", 1)[0]
+        notes = json.loads(header.split(": ", 1)[1]) if ": " in header else {}
+        scenario = load_scenario(path)
+        family = next(f for f in FAMILIES if path.stem.startswith(f + "_"))
+        kind, index = path.stem[len(family) + 1 :].rsplit("_", 1)
+        doc = read_toml(path, "scenario file")
+        seed = int(doc["description"].split("(seed ")[1].split(",")[0])
+        goal_si = goal_si_at_end(scenario)
+        steps = run_steps(scenario, goal_si <= scenario.params["S_a"])
+        var = Variant(family, kind, int(index), seed, doc, notes)
+        items.append(Generated(var, path, replace(scenario, max_steps=steps), -1, goal_si, steps))
+    return items
+
+
 def generate(n: int, seed: int, folder: Path) -> tuple[list[Generated], dict[str, Any]]:
     """n variants over the families (discarded ones replaced by further indices)."""
     out: list[Generated] = []
@@ -613,7 +634,8 @@ def run_variant(path: str, mode: str, max_steps: int) -> dict[str, Any]:
     scenario = load_scenario(path)
     sim = Simulation(scenario, RunOptions(prediction=mode))
     log = sim.run(max_steps=max_steps)
-    s = summarize(log, scenario.dt, sim.config.safety.S_a)
+    S_a = sim.config.safety.S_a
+    s = summarize(log, scenario.dt, S_a)
     first_silent = next(
         (
             k
@@ -637,7 +659,24 @@ def run_variant(path: str, mode: str, max_steps: int) -> dict[str, Any]:
         "max_abs_jerk",
     )
     out = {k: s[k] for k in keep}
-    out.update(first_silent_step=first_silent, wall_s=round(time.perf_counter() - t0, 2))
+    # who caused the agent-caused steps: the robot at rest (an agent walked into it: only an
+    # evasion could help), the distance term alone over S_a, agents outside set or bounds
+    over = [st for st in log.steps if st.si > S_a + 1e-3]
+    inside = [
+        st.within_bounds if st.inside_set is None else st.inside_set and st.within_bounds
+        for st in over
+    ]
+    out.update(
+        violation_steps_robot_at_rest=sum(float(np.max(np.abs(st.qd))) <= 0.01 for st in over),
+        violation_steps_dsi_over=sum(st.dsi_term > S_a + 1e-3 for st in over),
+        violation_steps_agent_outside=sum(not x for x in inside),
+        fallback_kinds=dict(Counter(str(r["fallback"]) for r in log.replans if r["fallback"])),
+        first_silent_step=first_silent,
+        first_violation_step=next(
+            (k for k, st in enumerate(log.steps) if st.si > S_a + 1e-3), None
+        ),
+        wall_s=round(time.perf_counter() - t0, 2),
+    )
     return out
 
 
@@ -650,35 +689,60 @@ def _task(args: tuple[str, str, int]) -> tuple[str, str, dict[str, Any]]:
 
 
 def run_all(
-    items: list[Generated], modes: Iterable[str], jobs: int, progress: bool = True
+    items: list[Generated],
+    modes: Iterable[str],
+    jobs: int,
+    progress: bool = True,
+    sink: Path | None = None,
+    done: set[tuple[str, str]] | frozenset = frozenset(),
+    modes_first: bool = False,
 ) -> list[dict[str, Any]]:
-    tasks = [(str(g.path), m, g.max_steps) for g in items for m in modes]
+    """Every variant in every mode over ``jobs`` processes; each row is appended to ``sink``
+    (JSON lines) as soon as it is done, so that an interrupted batch keeps its results."""
+    modes = list(modes)
+    by_family: dict[str, list[Generated]] = {}
+    for g in items:
+        by_family.setdefault(g.variant.family, []).append(g)
+    # round-robin over the families, both modes of a variant together: a partial batch is a
+    # fair sample of the whole
+    order = [g for group in itertools.zip_longest(*by_family.values()) for g in group if g]
+    if modes_first:  # every variant in the first mode, then in the next (--resume)
+        tasks = [(str(g.path), m, g.max_steps) for m in modes for g in order]
+    else:
+        tasks = [(str(g.path), m, g.max_steps) for g in order for m in modes]
+    tasks = [t for t in tasks if (Path(t[0]).stem, t[1]) not in done]
     by_path = {str(g.path): g for g in items}
     rows: list[dict[str, Any]] = []
     ctx = multiprocessing.get_context("spawn" if sys.platform == "darwin" else "fork")
-    # the longest first (itri, then the robot-robot runs): fewer idle workers at the end
-    tasks.sort(key=lambda t: -by_path[t[0]].max_steps * (2 if "itri" in t[0] else 1))
     t0 = time.perf_counter()
-    with ctx.Pool(jobs) as pool:
-        for k, (path, mode, res) in enumerate(pool.imap_unordered(_task, tasks), 1):
-            g = by_path[path]
-            row = {
-                "name": g.variant.name,
-                "family": g.variant.family,
-                "kind": g.variant.kind,
-                "seed": g.variant.seed,
-                "index": g.variant.index,
-                "mode": mode,
-                "goal_free": g.goal_free,
-                "goal_si_end": round(g.goal_si, 4),
-                "max_steps": g.max_steps,
-                "repairs": g.repairs,
-                "notes": g.variant.notes,
-                **res,
-            }
-            rows.append(row)
-            if progress and (k % 20 == 0 or k == len(tasks)):
-                print(f"  {k}/{len(tasks)} runs, {time.perf_counter() - t0:.0f} s", flush=True)
+    fh = sink.open("a", encoding="utf-8") if sink is not None else None
+    try:
+        with ctx.Pool(jobs) as pool:
+            for k, (path, mode, res) in enumerate(pool.imap(_task, tasks), 1):
+                g = by_path[path]
+                row = {
+                    "name": g.variant.name,
+                    "family": g.variant.family,
+                    "kind": g.variant.kind,
+                    "seed": g.variant.seed,
+                    "index": g.variant.index,
+                    "mode": mode,
+                    "goal_free": g.goal_free,
+                    "goal_si_end": round(g.goal_si, 4),
+                    "max_steps": g.max_steps,
+                    "repairs": g.repairs,
+                    "notes": g.variant.notes,
+                    **res,
+                }
+                rows.append(row)
+                if fh is not None:
+                    fh.write(json.dumps(row) + "\n")
+                    fh.flush()
+                if progress and (k % 20 == 0 or k == len(tasks)):
+                    print(f"  {k}/{len(tasks)} runs, {time.perf_counter() - t0:.0f} s", flush=True)
+    finally:
+        if fh is not None:
+            fh.close()
     return rows
 
 
@@ -713,6 +777,11 @@ def aggregate(rows: list[dict[str, Any]], key: str = "family") -> list[dict[str,
                 "agent_steps": sum(r["agent_caused_violations"] for r in ok),
                 "agent_variants": sum(r["agent_caused_violations"] > 0 for r in ok),
                 "outside_bounds_steps": sum(r["steps_outside_bounds"] for r in ok),
+                "at_rest_steps": sum(r["violation_steps_robot_at_rest"] for r in ok),
+                # agent-caused only by the fallback: the agents were inside their set
+                "fallback_only_steps": sum(
+                    r["agent_caused_violations"] - r["violation_steps_agent_outside"] for r in ok
+                ),
                 "goal_free": len(free),
                 "reached_pct": 100.0 * len(reached) / len(free) if free else float("nan"),
                 "fallbacks_mean": float(np.mean([r["fallbacks"] for r in ok])) if ok else 0.0,
@@ -726,15 +795,18 @@ def aggregate(rows: list[dict[str, Any]], key: str = "family") -> list[dict[str,
 def markdown(agg: list[dict[str, Any]], key: str = "family") -> str:
     head = (
         f"| {key} | prediction | variants | silent viol. steps (variants) | agent-caused steps "
-        "(variants) | steps outside bounds | goal free at end | goal reached (% of free) | "
-        "fallbacks (mean) | steps to goal (median) | max SI |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "(variants) | of which: agents inside set, robot at rest | steps outside bounds | goal "
+        "free at end | goal reached (% of free) | fallbacks (mean) | steps to goal (median) | "
+        "max SI |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = [
         f"| {a[key]} | {a['mode']} | {a['variants']}"
         + (f" ({a['errors']} errors)" if a["errors"] else "")
         + f" | {a['silent_steps']} ({a['silent_variants']}) | {a['agent_steps']} "
-        f"({a['agent_variants']}) | {a['outside_bounds_steps']} | {a['goal_free']} | "
+        f"({a['agent_variants']}) | {a['fallback_only_steps']}, {a['at_rest_steps']} | "
+        f"{a['outside_bounds_steps']} | "
+        f"{a['goal_free']} | "
         f"{_fmt(a['reached_pct'], 1)} | {_fmt(a['fallbacks_mean'])} | "
         f"{_fmt(a['steps_median'], 0)} | {_fmt(a['max_si'], 3)} |"
         for a in agg
@@ -753,6 +825,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="output folder")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes")
     ap.add_argument("--modes", default="set,point", help="comma-separated predictions")
+    ap.add_argument(
+        "--tabulate", action="store_true", help="only write the table of DIR/results.jsonl"
+    )
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="finish an interrupted batch in DIR (every variant in the first mode first)",
+    )
     args = ap.parse_args(argv)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     if args.n < 3 or args.jobs < 1 or any(m not in MODES for m in modes) or args.seed < 0:
@@ -762,16 +842,30 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--out must not be static_scenarios/")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    items, stats = generate(args.n, args.seed, out / "variants")
-    t_gen = time.perf_counter() - t0
-    print(f"generated {len(items)} variants in {t_gen:.0f} s: {json.dumps(stats)[:400]}")
-    rows = run_all(items, modes, args.jobs)
-    with (out / "results.jsonl").open("w", encoding="utf-8") as fh:
-        for r in sorted(rows, key=lambda r: (r["name"], r["mode"])):
-            fh.write(json.dumps(r) + "\n")
+    sink = out / "results.jsonl"
+    if args.tabulate:  # the table of an earlier (maybe interrupted) batch
+        rows = [json.loads(line) for line in sink.read_text(encoding="utf-8").splitlines()]
+        stats = json.loads((out / "generation.json").read_text(encoding="utf-8"))
+        n_var, t_gen = len({r["name"] for r in rows}), float("nan")
+    elif args.resume:  # an interrupted batch: its variants, the runs not done yet
+        rows = [json.loads(line) for line in sink.read_text(encoding="utf-8").splitlines()]
+        stats = json.loads((out / "generation.json").read_text(encoding="utf-8"))
+        items = load_generated(out / "variants")
+        done = {(r["name"], r["mode"]) for r in rows}
+        print(f"resuming: {len(items)} variants, {len(done)} runs done", flush=True)
+        rows += run_all(items, modes, args.jobs, sink=sink, done=done, modes_first=True)
+        n_var, t_gen = len(items), float("nan")
+    else:
+        items, stats = generate(args.n, args.seed, out / "variants")
+        t_gen = time.perf_counter() - t0
+        (out / "generation.json").write_text(json.dumps(stats, indent=1), encoding="utf-8")
+        print(f"generated {len(items)} variants in {t_gen:.0f} s", flush=True)
+        sink.write_text("", encoding="utf-8")
+        rows = run_all(items, modes, args.jobs, sink=sink)
+        n_var = len(items)
     text = (
         f"`python scripts/stress_family.py --n {args.n} --seed {args.seed} --jobs {args.jobs}`"
-        f" — {len(items)} variants, generation {t_gen:.0f} s, total "
+        f" — {n_var} variants, {len(rows)} runs, generation {t_gen:.0f} s, total "
         f"{time.perf_counter() - t0:.0f} s\n\n"
         + markdown(aggregate(rows))
         + "\n"
@@ -783,7 +877,6 @@ def main(argv: list[str] | None = None) -> int:
         + "\n"
     )
     (out / "table.md").write_text(text, encoding="utf-8")
-    (out / "generation.json").write_text(json.dumps(stats, indent=1), encoding="utf-8")
     print(text)
     return 0
 
