@@ -105,7 +105,7 @@ class PanelValues:
 
 
 HEADING = (
-    "### ellipsafe: a robot arm that plans around people\n"
+    "#### ellipsafe: a robot arm that plans around people\n"
     "The robot replans its motion online so that no ellipsoid of a person (or of another robot) "
     "comes too close to the ellipsoid coordinates of its links (C.-S. Tsai, 2014). Drag a "
     "hand's handle into its way and watch it detour, brake or evade."

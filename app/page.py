@@ -40,13 +40,19 @@ document.title = %(title)s;
       if (!id || document.getElementById(id)) return;
       var row = label.parentElement;
       for (var i = 0; i < 4 && row; i++, row = row.parentElement) {
-        var input = row.querySelector("input:not([id]), textarea:not([id])");
-        if (input) { input.id = id; return; }
+        var input = row.querySelector("input, textarea");
+        if (input) { input.id = id; return; }  // Mantine's own id named nothing
       }
     });
   }
+  var queued = false;
+  function later() {  // at most once a frame: the panel changes ~10 times a second
+    if (queued) return;
+    queued = true;
+    requestAnimationFrame(function () { queued = false; link(); });
+  }
   link();
-  new MutationObserver(link).observe(document.body, { childList: true, subtree: true });
+  new MutationObserver(later).observe(document.body, { childList: true, subtree: true });
 })();
 """
 

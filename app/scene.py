@@ -44,7 +44,7 @@ TRACE_COLOR = (90, 90, 90)
 MEASURED_COLOR = (20, 90, 230)  # the sensor's noisy agent centres (noise on)
 TRACE_POINTS = 300  # about 3 s of control steps
 GROUPS = ("ellipsoids", "agents", "handles", "markers")  # parent frames of the node sets
-GRID_SIZE = 8.0  # m: the ground grid reaches past the panels at any zoom a visitor starts from
+GRID_SIZE = 4.0  # m: the ground grid reaches past the panels from the starting views
 
 DragHandler = Callable[[str, str, np.ndarray, np.ndarray], None]
 """(group, phase "start" | "update" | "end", position (3,), wxyz (4,)) -> None."""

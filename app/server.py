@@ -19,7 +19,8 @@ replan (:meth:`Simulation.set_options`). An exception in a callback or in the pl
 reported in the panel and never ends a loop.
 
 Looping (the *Loop* checkbox, on in ``ellipsafe serve``): once the robot is at its goal, at rest,
-and the agents' script is over, the run holds ``LOOP_HOLD_S`` of simulated time and starts again
+and the agents' script is over, the run holds ``LOOP_HOLD_S`` (simulated or wall-clock time,
+whichever passes first) and starts again
 (robot at its start, agents' script from t = 0, drags undone; a master robot's cycles repeat), so
 a page opened later is never a still picture. The plots run on across a restart.
 
@@ -62,7 +63,9 @@ SCENE_HZ = 30.0
 PLOT_EVERY = 3  # drawing frames per plot/status update (about 10 Hz)
 MAX_LAG = 0.25  # s: a backlog longer than this is dropped instead of caught up
 KEEP_STEPS = 2000  # log entries kept in memory (the demo runs indefinitely)
-LOOP_HOLD_S = 2.0  # s of simulated time at the goal (script over) before a loop restarts
+#: s at the goal (script over) before a loop restarts: of simulated time, or of wall-clock time
+#: when that passes first (a loaded machine runs the demo slower than real time).
+LOOP_HOLD_S = 2.0
 MESSAGE_S = 12.0  # s a message stays in the panel
 #: Motion bounds of a dragged person's group until the scenario declares its own
 #: (``scenario.agent_bounds``): ISO 13855's hand speed K = 2000 mm/s, and 10 m/s².
@@ -156,6 +159,7 @@ class DemoApp:
         self.loop = bool(loop)
         self.loops = 0  # restarts so far
         self._goal_since: float | None = None  # sim time the loop condition has held since
+        self._goal_wall: float = 0.0  # and its wall-clock time (time.monotonic())
         self._t_offset = 0.0  # plot time of the current run's t = 0 (plots run on across loops)
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -355,8 +359,10 @@ class DemoApp:
             return
         sim = self.sim
         if self._goal_since is None:
-            self._goal_since = sim.t
-        elif sim.t - self._goal_since >= LOOP_HOLD_S - 1e-9:
+            self._goal_since, self._goal_wall = sim.t, time.monotonic()
+        elif sim.t - self._goal_since >= LOOP_HOLD_S - 1e-9 or (
+            self.paced and time.monotonic() - self._goal_wall >= LOOP_HOLD_S
+        ):
             self._restart()
 
     def _restart(self) -> None:
@@ -375,7 +381,10 @@ class DemoApp:
         """Seconds (simulated) until the loop restarts, or None when it is not counting down."""
         if not self.loop or self._goal_since is None:
             return None
-        return max(0.0, LOOP_HOLD_S - (self.sim.t - self._goal_since))
+        left = LOOP_HOLD_S - (self.sim.t - self._goal_since)
+        if self.paced:
+            left = min(left, LOOP_HOLD_S - (time.monotonic() - self._goal_wall))
+        return max(0.0, left)
 
     def _on_replan(self, entry: dict[str, Any], t: float) -> None:
         self.replans_seen += 1
