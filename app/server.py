@@ -447,6 +447,7 @@ class DemoApp:
             self._reset_counters()
             self._t_offset = 0.0
             self._goal_since = None
+            self.loops = 0
             self.plots.clear()
         self.report("reset")
         self.draw()
@@ -545,6 +546,7 @@ class DemoApp:
             self._reset_counters()
             self._t_offset = 0.0
             self._goal_since = None
+            self.loops = 0
             with self.view_lock, self.server.atomic():
                 self.scene.remove()
                 self.plots.remove()

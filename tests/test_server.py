@@ -465,3 +465,123 @@ def test_typed_numbers_are_read_from_the_text_as_typed(fresh: DemoApp) -> None:
         assert "S_a" in app.messages[-1] and "refused" in app.messages[-1]
         assert app.panel.S_a.value == "1"  # shown again (settle_s = 0 here)
     assert "S_a = (empty) refused" in app.messages[-4]
+
+
+# -- looping, drags within a person's bounds, the description panel ----------------------------
+
+
+def _run_to_goal(app: DemoApp, limit: int = 2000) -> int:
+    """Steps until the robot is at its goal with the agents' script over."""
+    for k in range(limit):
+        if app.sim.at_goal(app.sim.z) and app.sim.t >= app.script_end():
+            return k
+        app.advance(1)
+    raise AssertionError("never at the goal")
+
+
+def test_the_loop_restarts_2_s_after_the_goal_and_the_plots_run_on(fresh: DemoApp) -> None:
+    app = fresh
+    app.panel.loop.value = True
+    try:
+        assert app.loop
+        _run_to_goal(app)
+        t_goal = app.sim.t
+        hold = round(2.0 / app.scenario.dt)
+        app.advance(hold - 2)
+        assert app.loops == 0 and app.loop_countdown() is not None
+        app.update_status()
+        assert "starting again in" in app.panel.status.content
+        app.advance(3)
+        assert app.loops == 1
+        assert app.sim.t < 0.05  # the robot back at its start, the script from t = 0
+        np.testing.assert_allclose(app.sim.z[: app.sim.robot.n], app.scenario.q_start, atol=1e-2)
+        si_t = app.plots.arrays()[0][0]
+        assert np.all(np.diff(si_t) > 0) and si_t[-1] > t_goal + 1.9  # the plots run on
+        app.update_status()
+        assert "loop 2" in app.panel.status.content
+        # off: at the goal it stays
+        app.panel.loop.value = False
+        _run_to_goal(app)
+        app.advance(hold + 10)
+        assert app.loops == 1
+    finally:
+        app.panel.loop.value = False
+
+
+def test_the_loop_waits_while_a_handle_is_held(fresh: DemoApp) -> None:
+    app = fresh
+    app.set_loop(True)
+    try:
+        _run_to_goal(app)
+        home = app.agents.anchors()["body"].position
+        app.on_drag("body", "start", lift(home), QUAT_ID)  # a visitor holds the body's handle
+        app.advance(round(3.0 / app.scenario.dt))
+        assert app.loops == 0
+        app.on_drag("body", "end", lift(home), QUAT_ID)
+        app.advance(round(2.1 / app.scenario.dt))
+        assert app.loops == 1 and app.agents.held == set()  # the restart undid the drag
+    finally:
+        app.set_loop(False)
+
+
+def test_drag_bounds_come_from_the_scenario_or_the_defaults() -> None:
+    from types import SimpleNamespace
+
+    from app.server import drag_bounds
+
+    assert drag_bounds(SimpleNamespace(), [0, 1]) == (2.0, 10.0)  # until the merge
+    bounds = SimpleNamespace(
+        max_speed=np.array([2.0, 1.6, 1.6, 2.0]), max_acceleration=np.array([10.0, 8.0, 6.0, 9.0])
+    )
+    scenario = SimpleNamespace(agent_bounds=bounds)
+    assert drag_bounds(scenario, [0, 3]) == (2.0, 9.0)
+    assert drag_bounds(scenario, [1, 2, 3]) == (1.6, 6.0)  # the smallest of the group
+
+
+def test_a_flick_while_playing_is_followed_within_the_bounds(fresh: DemoApp) -> None:
+    """Playing, a 0.4 m flick of the left hand in one pointer event: the hand follows within
+    2 m/s and 10 m/s² (the estimator's input), the status says the pointer outruns it, and it
+    reaches the pointer. Paused, the same drag places the hand at once (as before)."""
+    app = fresh
+    from app.server import DEFAULT_MAX_ACCELERATION, DEFAULT_MAX_SPEED
+
+    _park_hands(app)  # paused: placed at once
+    np.testing.assert_allclose(app.agents.anchors()["left_hand"].position, (0.75, -0.5))
+    app.advance(5)
+    app.playing = True  # as play() does, without starting the paced loop
+    app.agents.limit_motion = True
+    try:
+        idx = app.agents.groups["left_hand"]
+        home = app.agents.anchors()["left_hand"].position.copy()
+        target = home + np.array([-0.4, 0.0])
+        app.on_drag("left_hand", "start", lift(home), QUAT_ID)
+        app.on_drag("left_hand", "update", lift(target), QUAT_ID)
+        app.advance(1)
+        app.update_status()
+        assert "outruns the left_hand" in app.panel.status.content
+        app.on_drag("left_hand", "end", lift(target), QUAT_ID)
+        app.advance(80)
+        steps = app.sim.log.steps[-81:]
+        centers = np.array([rec.centers[idx] for rec in steps])  # (k, group, m)
+        dt = app.scenario.dt
+        vel = np.diff(centers, axis=0) / dt
+        acc = np.diff(vel, axis=0) / dt
+        assert np.linalg.norm(vel, axis=-1).max() <= DEFAULT_MAX_SPEED * (1 + 1e-9)
+        assert np.linalg.norm(acc, axis=-1).max() <= DEFAULT_MAX_ACCELERATION * (1 + 1e-9)
+        speeds = np.linalg.norm(np.array([rec.velocities[idx] for rec in steps]), axis=-1)
+        assert speeds.max() <= DEFAULT_MAX_SPEED * (1 + 1e-9)  # what the MSI and sensor see
+        np.testing.assert_allclose(centers[-1].mean(axis=0), target, atol=1e-9)  # arrived
+        app.update_status()
+        assert "outruns" not in app.panel.status.content
+    finally:
+        app.pause()
+
+
+def test_the_panel_describes_each_scenario(fresh: DemoApp) -> None:
+    app = fresh
+    assert "two_link_hrc" in app.panel.description.content
+    assert app.scenario.description.split()[0] in app.panel.description.content
+    app.panel.scenario.value = "itri_rrc"
+    assert "itri_rrc" in app.panel.description.content
+    assert "ellipsafe" in app.panel.heading.content
+    assert "Goal" in app.panel.legend.content
