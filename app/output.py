@@ -17,6 +17,26 @@ from typing import Any
 from planner.exceptions import EllipsafeError
 
 
+def new_folders(path: Path) -> list[Path]:
+    """``path`` and its parents that do not exist yet, deepest first (what creating it adds)."""
+    out: list[Path] = []
+    p = Path(path).absolute()
+    while not p.exists() and p != p.parent:
+        out.append(p)
+        p = p.parent
+    return out
+
+
+def remove_if_empty(folders: list[Path]) -> None:
+    """Remove the folders (deepest first) that are still empty: a command that failed before
+    writing anything leaves no empty output folder behind."""
+    for folder in folders:
+        try:
+            folder.rmdir()  # only an empty folder goes
+        except OSError:
+            return
+
+
 def writable_folder(path: Path, option: str = "--out") -> Path:
     """Create ``path`` (and its parents) and check that a file can be written in it.
 

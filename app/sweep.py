@@ -562,12 +562,23 @@ def sweep_command(args: argparse.Namespace) -> str:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run the sweep, write the outputs and print the markdown table."""
-    from app.output import writable_folder
-    from planner.paths import SCENARIOS_DIR
+    from app.output import new_folders, remove_if_empty, writable_folder
     from planner.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)  # a bad name fails here, with one line
-    out = writable_folder(args.out or Path("runs") / f"sweep_{scenario.name}")
+    target = args.out or Path("runs") / f"sweep_{scenario.name}"
+    created = new_folders(target)
+    out = writable_folder(target)
+    try:
+        return _sweep(args, scenario, out)
+    except BaseException:  # no empty output folder left by a sweep that never ran
+        remove_if_empty(created)
+        raise
+
+
+def _sweep(args: argparse.Namespace, scenario: Any, out: Path) -> int:
+    from planner.paths import SCENARIOS_DIR
+
     # a shipped scenario by its name (a remote worker has its own copy), any other by its path
     shipped = Path(args.scenario).suffix != ".toml" and scenario.path.parent == SCENARIOS_DIR
     name = str(args.scenario) if shipped else str(scenario.path.resolve())

@@ -170,10 +170,13 @@ def test_a_malformed_scheduler_address_is_one_line(address: str, capsys) -> None
     assert len(err.splitlines()) == 1 and "--scheduler" in err and repr(address) in err
 
 
-def test_an_unreachable_scheduler_is_one_line(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+def test_an_unreachable_scheduler_is_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys, tmp_path: Path
+) -> None:
     import app.sweep
     from app.cli import main
 
+    monkeypatch.chdir(tmp_path)  # the default --out is relative: runs/sweep_<scenario>
     monkeypatch.setattr(app.sweep, "SCHEDULER_TIMEOUT_S", 1.0)
     argv = ["sweep", "two_link_hrc", "--seeds", "1", "--noise-sigma", "0", "--steps", "5",
             "--no-progress", "--scheduler", "tcp://127.0.0.1:1"]  # fmt: skip
@@ -181,3 +184,4 @@ def test_an_unreachable_scheduler_is_one_line(monkeypatch: pytest.MonkeyPatch, c
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert "--scheduler tcp://127.0.0.1:1: no Dask scheduler answered within 1 s" in err
+    assert not (tmp_path / "runs").exists()  # the sweep never ran: no empty output folder left
