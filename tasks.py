@@ -7,12 +7,18 @@
 
 Needs nothing but Python >= 3.11 (venv and pip ship with it). Extra arguments after the job are
 passed on (``python3 tasks.py demo --port 8090``, ``python3 tasks.py test -k kinematics``).
+
+The ``ellipsafe`` command is installed into .venv, not on PATH: run ``.venv/bin/ellipsafe`` (or
+``source .venv/bin/activate`` first). Ctrl+C on the demo stops it quietly (the signal goes to
+``ellipsafe serve``, which shuts the server down).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
+import signal
 import subprocess
 import sys
 import venv
@@ -27,6 +33,41 @@ STAMP = VENV / ".ellipsafe-installed"
 
 def _run(*cmd: str | Path) -> int:
     return subprocess.call([str(c) for c in cmd], cwd=ROOT)
+
+
+def _run_forwarding(*cmd: str | Path) -> int:
+    """Run a long job (the demo) and hand it Ctrl+C and SIGTERM: this script then waits for it
+    to stop and returns its exit code, with no KeyboardInterrupt traceback of its own."""
+    proc = subprocess.Popen([str(c) for c in cmd], cwd=ROOT)
+
+    def forward(signum: int, _frame: object) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signum)
+
+    signal.signal(signal.SIGINT, forward)  # a terminal's Ctrl+C reaches the child too
+    signal.signal(signal.SIGTERM, forward)
+    while True:
+        try:
+            code = proc.wait()
+            break
+        except KeyboardInterrupt:  # (before the handler was installed)
+            forward(signal.SIGINT, None)
+    return 0 if code == -signal.SIGINT else code
+
+
+def where() -> str:
+    """How to reach the installed command (it is not on PATH)."""
+    exe = BIN / "ellipsafe"
+    try:
+        shown = exe.relative_to(Path.cwd())
+    except ValueError:
+        shown = exe
+    activate = BIN / ("activate.bat" if os.name == "nt" else "activate")
+    return (
+        f"the ellipsafe command is {shown} (not on PATH; or first run: source {activate})"
+        if os.name != "nt"
+        else f"the ellipsafe command is {shown} (not on PATH; or first run {activate})"
+    )
 
 
 def setup(extras: str = "") -> None:
@@ -58,9 +99,11 @@ def main() -> None:
     job, *rest = sys.argv[1:] or ["demo"]
     if job == "setup":
         setup("test")
+        print(where(), flush=True)
     elif job == "demo":
         setup()
-        sys.exit(_run(BIN / "ellipsafe", "serve", *rest))
+        print(where(), flush=True)
+        sys.exit(_run_forwarding(BIN / "ellipsafe", "serve", *rest))
     elif job == "test":
         setup("test")
         for cmd in (("ruff", "check", "."), ("ruff", "format", "--check", ".")):
