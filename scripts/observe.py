@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
             args.shots.mkdir(parents=True, exist_ok=True)
             t0 = time.monotonic()
             total = 60.0 * args.minutes
-            shots = {0: 0.1 * total, 1: 0.5 * total, 2: total - 1.0}
+            shots = {0: 0.1 * total, 1: 0.5 * total}  # and observe_2.png at the end
             taken: set[int] = set()
             prev: tuple[np.ndarray, np.ndarray] | None = None
             while (elapsed := time.monotonic() - t0) < total:
@@ -78,6 +78,10 @@ def main(argv: list[str] | None = None) -> int:
                 moving = moved_ee > 1e-3 or moved_agents > 1e-3
                 rows.append((elapsed, app.sim.t, app.loops, moved_ee, moved_agents, moving))
                 time.sleep(max(0.0, args.every - (time.monotonic() - t0 - elapsed)))
+            try:
+                page.screenshot(path=str(args.shots / "observe_2.png"))
+            except Exception as exc:
+                print(f"screenshot 2 failed: {exc}".splitlines()[0])
             browser.close()
     finally:
         app.stop()

@@ -48,7 +48,7 @@ from tests.browser_scene import (
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 TIMEOUT_MS = 25_000  # a loaded 2-core machine renders slowly
-CONNECT_MS = 90_000  # a page's first load and replay, with another page open, at load ~10
+CONNECT_MS = 180_000  # a first load and replay beside another open page: 90 s was short at load 29
 
 pytestmark = pytest.mark.browser
 
