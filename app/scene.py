@@ -43,12 +43,8 @@ PLAN_COLOR = (230, 120, 0)
 TRACE_COLOR = (90, 90, 90)
 MEASURED_COLOR = (20, 90, 230)  # the sensor's noisy agent centres (noise on)
 TRACE_POINTS = 300  # about 3 s of control steps
-GROUPS = ("ellipsoids", "agents", "handles", "markers")
-SET_COLOR = (
-    70,
-    130,
-    230,
-)  # the prediction set's grown ellipsoids  # parent frames of the node sets
+GROUPS = ("ellipsoids", "agents", "handles", "markers")  # parent frames of the node sets
+SET_COLOR = (70, 130, 230)  # the prediction set's grown ellipsoids
 GRID_SIZE = 8.0  # m: the ground grid reaches past the panels at any zoom a visitor starts from
 
 DragHandler = Callable[[str, str, np.ndarray, np.ndarray], None]
