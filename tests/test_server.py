@@ -605,7 +605,7 @@ def test_drag_bounds_come_from_the_scenario_or_the_defaults() -> None:
 
 
 def test_a_flick_while_playing_is_followed_within_the_bounds(fresh: DemoApp) -> None:
-    """Playing, a 0.4 m flick of the left hand in one pointer event: the hand follows within
+    """Playing, a flick of the left hand in one pointer event: the hand follows within
     2 m/s and 2.5 m/s² (the estimator's input), the status says the pointer outruns it, and it
     reaches the pointer. Paused, the same drag places the hand at once (as before)."""
     app = fresh
@@ -622,15 +622,18 @@ def test_a_flick_while_playing_is_followed_within_the_bounds(fresh: DemoApp) -> 
     try:
         idx = app.agents.groups["left_hand"]
         home = app.agents.anchors()["left_hand"].position.copy()
-        target = home + np.array([-0.4, 0.0])
+        follower_gap = max_speed**2 / (2 * max_acc)  # the pointer outruns it beyond this
+        flick = follower_gap + 0.2
+        target = home + np.array([flick, 0.0])  # away from the robot
         app.on_drag("left_hand", "start", lift(home), QUAT_ID)
         app.on_drag("left_hand", "update", lift(target), QUAT_ID)
         app.advance(1)
         app.update_status()
         assert "outruns the left_hand" in app.panel.status.content
         app.on_drag("left_hand", "end", lift(target), QUAT_ID)
-        app.advance(120)  # 0.4 m at 2.5 m/s²: at least 2·√(0.4/2.5) = 0.8 s
-        steps = app.sim.log.steps[-121:]
+        n = int(np.ceil((flick / max_speed + max_speed / max_acc) / app.scenario.dt)) + 40
+        app.advance(n)  # the time-optimal follower: accelerate, cruise at max_speed, brake
+        steps = app.sim.log.steps[-(n + 1) :]
         centers = np.array([rec.centers[idx] for rec in steps])  # (k, group, m)
         dt = app.scenario.dt
         vel = np.diff(centers, axis=0) / dt
