@@ -3,6 +3,8 @@
 # (README.md, section Docker: the demo has no authentication; --init forwards docker stop)
 FROM python:3.11-slim
 
+# The wheel carries robots/ and static_scenarios/ itself (planner/_data); ELLIPSAFE_ROOT points at
+# the copies below so that a folder mounted over one of them replaces it (README, Docker: Data).
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
