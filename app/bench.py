@@ -1025,7 +1025,9 @@ def write_report(report: BenchReport, out: Path) -> tuple[Path, Path]:
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="about a minute: capped runs")
-    p.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder")
+    p.add_argument(
+        "--out", type=Path, default=None, help="output folder (default runs/bench, runs/scaling)"
+    )
     p.add_argument(
         "--scenarios", nargs="+", choices=SCENARIOS, default=None, help="subset of scenarios"
     )
@@ -1041,6 +1043,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="skip the QP/QPS runs with the real-time deadline (rows 'rt')",
     )
+    from app.scaling import add_arguments as add_scaling_arguments
+
+    add_scaling_arguments(p)  # --scaling and its options (app/scaling.py)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -1068,15 +1073,20 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
 def cmd_bench(args: argparse.Namespace) -> int:
     """Run the bench, write bench.md / bench.csv, print the table and the machine."""
     from app.output import writable_folder
+    from app.scaling import cmd_scaling, refuse_scaling_options
 
+    if args.scaling:
+        return cmd_scaling(args)
+    refuse_scaling_options(args)
     cfg = config_from_args(args)
-    writable_folder(args.out)  # before the bench, not after it
+    out = Path("runs/bench") if args.out is None else args.out
+    writable_folder(out)  # before the bench, not after it
 
     def say(msg: str) -> None:
         print(f"[bench] {msg}", file=sys.stderr, flush=True)
 
     report = run_bench(cfg, progress=say)
-    md, csv_path = write_report(report, args.out)
+    md, csv_path = write_report(report, out)
     print(render_markdown(report))
     print(f"wrote {md} and {csv_path}")
     return 0
