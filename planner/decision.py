@@ -72,6 +72,10 @@ class PlannerConfig:
             a Clarabel backup its time, :data:`planner.qp.BACKUP_COST_ITERS`); once it is
             spent no further pass starts and the evasive solve is skipped, so a late replan
             ends with the best verified plan or a fallback instead of overrunning.
+        hard_steps: a horizon longer than this keeps its safety rows hard on the first
+            ``hard_steps`` steps only: later steps are soft (:data:`planner.qp.TAIL_PENALTY`)
+            and a plan is verified on the hard steps (docs/scaling.md). The default, 16, is the
+            longest shipped horizon (0.16 s): N ≤ 16 plans exactly as before.
     """
 
     dt: float
@@ -89,6 +93,7 @@ class PlannerConfig:
     lookahead_steps: int = 0
     lookahead_samples: int = 4
     deadline_s: float | None = None
+    hard_steps: int = 16
 
 
 @dataclass(frozen=True)
@@ -295,12 +300,16 @@ class DecisionMaker:
         r, c = self.robot, self.config
         qp = QPProblem(
             n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=cap_d + cap_m, weights=c.weights,
-            q_only=cap_d, lookahead_rows=self.n_lookahead,
+            q_only=cap_d, lookahead_rows=self.n_lookahead, hard_steps=self._hard_steps(),
         )  # fmt: skip
         qp.params["u_lo"].value = -r.acc_limit
         qp.params["u_hi"].value = r.acc_limit
         qp.compile()  # canonicalised here, not inside the first replan
         return qp
+
+    def _hard_steps(self) -> int:
+        """Steps whose safety rows are hard and verified: min(N, hard_steps)."""
+        return max(1, min(self.config.N, self.config.hard_steps))
 
     def _build_soft(self, cap_d: int, cap_m: int) -> QPProblem:
         """The soft-constrained twin of the QP (the evasive fallback), compiled up front: its
@@ -309,6 +318,7 @@ class DecisionMaker:
         soft = QPProblem(
             n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=cap_d + cap_m, weights=c.weights,
             soft_penalty=SOFT_PENALTY, q_only=cap_d, lookahead_rows=self.n_lookahead,
+            hard_steps=self._hard_steps(),
         )  # fmt: skip
         soft.params["u_lo"].value = -r.acc_limit
         soft.params["u_hi"].value = r.acc_limit
@@ -597,6 +607,8 @@ class DecisionMaker:
         if cfg.formulation == "qps":
             self._shift_selection()
         self._shift_margin()
+        if self.prev is not None:  # the solver's warm start moves with the plan (planner.qp)
+            self.qp.shift_warm_start(cfg.Tc)
         z_lin = self.linearization_point(z0)
         eps = cfg.epsilon
         p = self.qp.params
@@ -722,7 +734,8 @@ class DecisionMaker:
         z = rollout(z0, u, self.config.dt)  # exact states of the inputs (no solver tolerance)
         g = self.true_rows(z, pred)
         inside = np.all((z >= self.z_lo) & (z <= self.z_hi)) and np.all(np.isfinite(g))
-        worst = (float(g.max()) if g.size else 0.0) if inside else float("inf")
+        hard = g[: self._hard_steps()]  # a soft tail (hard_steps < N) is not verified
+        worst = (float(hard.max()) if hard.size else 0.0) if inside else float("inf")
         return z, u, worst, g
 
     def _fallback(

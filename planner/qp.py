@@ -33,6 +33,12 @@ RELAX_PENALTY = 1e3  # price of giving up a whole step's back-off
 RELAX_SCALE = float(np.sqrt(RELAX_PENALTY))  # the solver's variable is RELAX_SCALE·ρ_k
 # price per unit of violated look-ahead row (rows normalised by their gradient: ≈ rad of q_(N))
 LOOKAHEAD_PENALTY = 1e3
+# Soft tail of a long horizon (QPProblem(hard_steps=K) with K < N): every safety row of a step
+# k ≥ K may be violated by that step's τ_k ≥ 0 at the L1 price TAIL_PENALTY·τ_k (rows normalised:
+# τ ≈ rad). The price is that of the look-ahead rows: large against the objective, so an
+# optimum keeps the tail whenever the hard steps allow it (an exact penalty), but a prediction
+# that makes the far end infeasible no longer makes the whole QP infeasible (docs/scaling.md).
+TAIL_PENALTY = 1e3
 # ADMM tolerances with polishing (which recovers the exact active-set solution when it succeeds);
 # every plan is verified on the true SI and the bounds afterwards anyway (planner.decision).
 # Measured over the 16 runs of the scenario matrix (4 scenarios x QP/QPS x candidates 1/2), with
@@ -143,6 +149,31 @@ class QPWeights:
     k_v: float = 0.0
 
 
+def _soft_tail(
+    g_z: cp.Expression, N: int, capacity: int, hard_steps: int
+) -> tuple[cp.Expression, cp.Variable]:
+    """g_z − τ on every row of the steps k ≥ hard_steps (one τ_k per step, shared by its rows):
+    the soft tail of :class:`QPProblem`. The solver's variable is τ_cost = TAIL_PENALTY·τ at unit
+    price (as for ρ and σ_T), entered through one constant sparse matrix (one entry per row)."""
+    tail = N - hard_steps
+    tail_cost = cp.Variable(tail, name="tail_cost")
+    rows = np.arange(hard_steps * capacity, N * capacity)
+    cols = np.repeat(np.arange(tail), capacity)
+    E = sp.csc_matrix(
+        (np.full(len(rows), 1.0 / TAIL_PENALTY), (rows, cols)), shape=(N * capacity, tail)
+    )
+    return g_z - E @ tail_cost, tail_cost
+
+
+def _shift_block(steps: int, inner: int, order: str, shift: int) -> np.ndarray:
+    """For a block of ``steps`` × ``inner`` entries flattened in ``order`` ("C": step-major,
+    "F": column-major), the old position of each new entry when step k takes the old step
+    min(k + shift, steps − 1)."""
+    k = np.minimum(np.arange(steps) + shift, steps - 1)
+    old = np.arange(steps * inner).reshape((steps, inner), order=order)  # old[k, j]: position
+    return old[k].reshape(-1, order=order)
+
+
 class QPProblem:
     """Problem (4.37) for a robot with n joints in an m-dimensional task space.
 
@@ -163,6 +194,10 @@ class QPProblem:
         lookahead_rows: rows G_T q_(N) ≤ h_T + σ_T on the last planned position, soft with the
             L1 price LOOKAHEAD_PENALTY·Σσ_T (planner.decision: the distance the robot, parked
             there, would keep from the agents extrapolated past the horizon). 0: none.
+        hard_steps: the safety rows of the first ``hard_steps`` steps are hard; those of every
+            later step k read G_k z_(k) ≤ h_k + τ_k with one slack τ_k ≥ 0 per step at the L1
+            price TAIL_PENALTY·τ_k (:data:`TAIL_PENALTY`). ``None`` (or ≥ N): all hard, the
+            problem of (4.37) itself.
     """
 
     def __init__(
@@ -177,11 +212,13 @@ class QPProblem:
         soft_penalty: float | None = None,
         q_only: int = 0,
         lookahead_rows: int = 0,
+        hard_steps: int | None = None,
     ) -> None:
         if not 0 <= q_only <= capacity:
             raise ValueError(f"q_only = {q_only} must lie in [0, capacity = {capacity}]")
         self.n, self.m, self.N, self.dt, self.capacity = n, m, N, dt, capacity
         self.q_only = q_only
+        self.hard_steps = N if hard_steps is None else max(0, min(int(hard_steps), N))
         self.weights = weights
         A, B = discrete_model(n, dt)
         Bw = B / dt  # z_(k+1) = A_d z_(k) + (B_d / Δt) w_(k)
@@ -255,6 +292,11 @@ class QPProblem:
         self.relax_cost = cp.Variable(N, name="relax_cost")
         self.relax = self.relax_cost / RELAX_SCALE
         g_z = g_z - cp.hstack([self.backoff[k] * self.relax[k] for k in range(N)])
+        self.tail_cost: cp.Variable | None = None
+        if self.hard_steps < N:
+            g_z, tail_cost = _soft_tail(g_z, N, capacity, self.hard_steps)
+            self.tail_cost = tail_cost
+            cost += cp.sum(tail_cost)
         cost += (RELAX_PENALTY / RELAX_SCALE) * cp.sum(self.relax_cost)
         constraints = [
             z[0] == A @ p["z0"] + Bw @ w[0],  # (4.10b), k = 0
@@ -266,6 +308,8 @@ class QPProblem:
             self.relax_cost >= 0,
             self.relax_cost <= RELAX_SCALE,
         ]
+        if self.tail_cost is not None:
+            constraints.append(self.tail_cost >= 0)
         if lookahead_rows:
             p["G_T"] = cp.Parameter((lookahead_rows, n), name="G_T")
             p["h_T"] = cp.Parameter(lookahead_rows, name="h_T")
@@ -287,6 +331,56 @@ class QPProblem:
         self._compiled: CompiledOSQP | None = None
         self.safety_constraint = constraints[-1]
         assert self.problem.is_dpp()
+        # How each variable and constraint is laid out in time (:meth:`shift_warm_start`): id ->
+        # (steps, entries per step, flattening order); ids not listed do not move.
+        self._time_layout: dict[int, tuple[int, int, str]] = {
+            self.z.id: (N, 2 * n, "F"),  # CVXPY flattens matrices column-major
+            self.w_flat.id: (N, n, "C"),
+            self.relax_cost.id: (N, 1, "C"),
+            constraints[1].id: (N - 1, 2 * n, "F"),  # dynamics k = 1 … N−1
+            **{c.id: (N, c.shape[1], "F") for c in constraints[2:6]},  # state / input bounds
+            **{c.id: (N, 1, "C") for c in constraints[6:8]},  # 0 ≤ ρ ≤ 1
+        }
+        for con in constraints[8:]:  # soft tail, look-ahead, safety (and the soft twin's σ)
+            if con.size == N * capacity:
+                self._time_layout[con.id] = (N, capacity, "C")
+            elif self.tail_cost is not None and con.size == N - self.hard_steps:
+                self._time_layout[con.id] = (N - self.hard_steps, 1, "C")
+        if self.tail_cost is not None:
+            self._time_layout[self.tail_cost.id] = (N - self.hard_steps, 1, "C")
+        if soft_penalty is not None:
+            self._time_layout[sigma_cost.id] = (N, capacity, "C")
+        self._shift_index: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def shift_warm_start(self, steps: int) -> None:
+        """Move the solver's warm start (its last primal and dual solution) ``steps`` steps
+        earlier in time, the last step repeated: the next solve starts a new replan, T_c steps
+        later, whose step k is the last one's step k + T_c (as for the linearisation point).
+
+        A warm start from the unshifted solution is off by T_c steps everywhere; on a long
+        horizon ADMM then needs many more iterations (docs/scaling.md).
+        """
+        if self._compiled is None or steps <= 0:
+            return
+        if steps not in self._shift_index:
+            prog = self._compiled.prog
+            ix = np.arange(prog.x.size)
+            for var in self._compiled.variables:
+                layout = self._time_layout.get(var.id)
+                if layout is not None:
+                    start = prog.var_id_to_col[var.id]
+                    ix[start : start + var.size] = start + _shift_block(*layout, steps)
+            iy = np.arange(self._compiled.n_rows)
+            start = 0
+            for con in prog.constraints:
+                layout = self._time_layout.get(con.id)
+                if layout is not None:
+                    iy[start : start + con.size] = start + _shift_block(*layout, steps)
+                start += con.size
+            if start != self._compiled.n_rows:  # not OSQP's row order: leave the duals
+                iy = np.arange(self._compiled.n_rows)
+            self._shift_index[steps] = (ix, iy)
+        self._compiled.shift(*self._shift_index[steps])
 
     @property
     def safety_params(self) -> list[cp.Parameter]:
@@ -488,9 +582,26 @@ class CompiledOSQP:
         self._time_limit = 0.0  # OSQP's time_limit setting now in force (0: none)
         self._stalled = False  # Clarabel's last solution rides coupled rows: Clarabel again
         self._x_last: np.ndarray | None = None  # the last usable solution (any solver)
+        self._y_last: np.ndarray | None = None  # ... and its dual (OSQP's sign convention)
+        self._pending: tuple[np.ndarray, np.ndarray] | None = None  # OSQP's next warm start
         self.backup_rounds = 0  # Clarabel solves of the backups so far (≥ backup_solves)
         self._backup_s: float | None = None  # what a backup costs (s), see BACKUP_COST_ITERS
         self._iteration_s = 0.0  # OSQP's last solve time per iteration (s)
+
+    @property
+    def n_rows(self) -> int:
+        """Rows of OSQP's A (equalities first)."""
+        return self._n_rows
+
+    def shift(self, ix: np.ndarray, iy: np.ndarray) -> None:
+        """Permute the last solution (x ← x[ix], y ← y[iy]): the next OSQP solve is
+        warm-started from it, the backup's row selection refers to it."""
+        if self._x_last is None:
+            return
+        self._x_last = self._x_last[ix]
+        if self._y_last is not None and self.solver is not None:
+            self._y_last = self._y_last[iy]
+            self._pending = (self._x_last, self._y_last)
 
     def _vector(self) -> np.ndarray:
         prog = self.prog
@@ -565,6 +676,9 @@ class CompiledOSQP:
                 self._stalled = status in _USABLE and _rides(y, self._coupled)
                 if status in _USABLE and self.solver is not None:
                     self.solver.warm_start(x=x, y=y)
+                    self._pending = None
+                if status in _USABLE:
+                    self._y_last = y
         # An unconverged iterate is still returned: the caller verifies every candidate plan
         # on the true SI and the bounds, so a usable iterate is not thrown away.
         if status in _USABLE and x is not None:
@@ -588,6 +702,9 @@ class CompiledOSQP:
             self.solver = solver  # only once setup succeeded
         else:
             self.solver.update(q=q, l=lower, u=upper, Ax=A.data)
+            if self._pending is not None:
+                self.solver.warm_start(x=self._pending[0], y=self._pending[1])
+        self._pending = None
         if limit != self._time_limit:
             self.solver.update_settings(time_limit=limit)
             self._time_limit = limit
@@ -600,7 +717,10 @@ class CompiledOSQP:
         self._iteration_s = float(res.info.solve_time) / max(self.last_iterations, 1)
         self.last_solver = "osqp"
         x = res.x if np.all(np.isfinite(res.x)) else None
-        return _STATUS.get(res.info.status, "solver_error"), x
+        status = _STATUS.get(res.info.status, "solver_error")
+        if x is not None and status in _USABLE and np.all(np.isfinite(res.y)):
+            self._y_last = res.y
+        return status, x
 
     def _backup_reserve(self) -> float:
         """Time (s) OSQP leaves to a Clarabel backup under a time limit: what the last finished
