@@ -39,6 +39,9 @@ LOOKAHEAD_PENALTY = 1e3
 # optimum keeps the tail whenever the hard steps allow it (an exact penalty), but a prediction
 # that makes the far end infeasible no longer makes the whole QP infeasible (docs/scaling.md).
 TAIL_PENALTY = 1e3
+# Horizons longer than this write J_p's sums over the horizon as running sums (QPProblem(banded=)):
+# the shipped horizons (12, 16) keep the dissertation's dense form, and their results.
+BANDED_FROM = 16
 # ADMM tolerances with polishing (which recovers the exact active-set solution when it succeeds);
 # every plan is verified on the true SI and the bounds afterwards anyway (planner.decision).
 # Measured over the 16 runs of the scenario matrix (4 scenarios x QP/QPS x candidates 1/2), with
@@ -165,6 +168,27 @@ def _soft_tail(
     return g_z - E @ tail_cost, tail_cost
 
 
+def _running_sum(
+    a: cp.Expression,
+    B: cp.Expression,
+    z: cp.Variable,
+    n: int,
+    dt: float,
+    band: list[tuple[cp.Constraint, cp.Constraint, cp.Variable]],
+) -> cp.Expression:
+    """a + Δt Σ_(k=1)^(N−1) B_k q̇_(k) (B = [B_1, …, B_(N−1)], (m, (N−1) n)) as the last entry
+    of a running sum S_(k) = S_(k−1) + Δt B_k q̇_(k), S_(0) = a: a variable S (N−1, m) and
+    equality rows that each touch one step. Appends (first row, other rows, S) to ``band``."""
+    N = z.shape[0]
+    m = a.shape[0]
+    S = cp.Variable((N - 1, m), name="running_sum")
+    terms = cp.vstack([B[:, k * n : (k + 1) * n] @ z[k, n:] for k in range(N - 1)])
+    first = S[0] == a + dt * terms[0]
+    rest = S[1:] == S[:-1] + dt * terms[1:]
+    band.append((first, rest, S))
+    return S[N - 2]
+
+
 def _shift_block(steps: int, inner: int, order: str, shift: int) -> np.ndarray:
     """For a block of ``steps`` × ``inner`` entries flattened in ``order`` ("C": step-major,
     "F": column-major), the old position of each new entry when step k takes the old step
@@ -198,6 +222,11 @@ class QPProblem:
             later step k read G_k z_(k) ≤ h_k + τ_k with one slack τ_k ≥ 0 per step at the L1
             price TAIL_PENALTY·τ_k (:data:`TAIL_PENALTY`). ``None`` (or ≥ N): all hard, the
             problem of (4.37) itself.
+        banded: write the sums Σ_k J_k q̇_(k) of (4.24), (4.31), (4.32) as running sums, one
+            equality row per step (:func:`_running_sum`), instead of one dense row over the
+            whole horizon. The same problem; its KKT matrix stays banded in time, so an
+            interior-point iteration (the Clarabel backup) costs O(N) instead of growing
+            superlinearly. ``None``: for N > BANDED_FROM.
     """
 
     def __init__(
@@ -213,6 +242,7 @@ class QPProblem:
         q_only: int = 0,
         lookahead_rows: int = 0,
         hard_steps: int | None = None,
+        banded: bool | None = None,
     ) -> None:
         if not 0 <= q_only <= capacity:
             raise ValueError(f"q_only = {q_only} must lie in [0, capacity = {capacity}]")
@@ -251,12 +281,23 @@ class QPProblem:
         self.params = p
 
         z, w = self.z, self.w
-        qd_mid = cp.reshape(z[: N - 1, n:], ((N - 1) * n,), order="C")  # q̇_(1) … q̇_(N−1)
-        e_p = p["a_pe"] + dt * (p["B_pe"] @ qd_mid)  # (4.24)
+        self.banded = N > BANDED_FROM if banded is None else bool(banded)
+        band: list[tuple[cp.Constraint, cp.Constraint, cp.Variable]] = []
+        if self.banded:  # the same sums as running sums, one step per row (_running_sum)
+            e_p = _running_sum(p["a_pe"], p["B_pe"], z, n, dt, band)
+        else:
+            qd_mid = cp.reshape(z[: N - 1, n:], ((N - 1) * n,), order="C")  # q̇_(1) … q̇_(N−1)
+            e_p = p["a_pe"] + dt * (p["B_pe"] @ qd_mid)  # (4.24)
         cost = weights.k_p * cp.sum_squares(e_p)  # (4.28)
         if orientation:
-            e_n = p["a_pn"] - p["a_pe"] + dt * ((p["B_pn"] - p["B_pe"]) @ qd_mid)  # (4.31)
-            e_s = p["a_ps"] - p["a_pe"] + dt * ((p["B_ps"] - p["B_pe"]) @ qd_mid)  # (4.32)
+            a_n, B_n = p["a_pn"] - p["a_pe"], p["B_pn"] - p["B_pe"]
+            a_s, B_s = p["a_ps"] - p["a_pe"], p["B_ps"] - p["B_pe"]
+            if self.banded:
+                e_n = _running_sum(a_n, B_n, z, n, dt, band)
+                e_s = _running_sum(a_s, B_s, z, n, dt, band)
+            else:
+                e_n = a_n + dt * (B_n @ qd_mid)  # (4.31)
+                e_s = a_s + dt * (B_s @ qd_mid)  # (4.32)
             cost += weights.k_p * weights.k_pns * (cp.sum_squares(e_n) + cp.sum_squares(e_s))
         # (4.12) with u = w / Δt: Σ_k ‖w_(k) − w_(k−1)‖², w_(−1) = Δt u_(−1). Written as one
         # constant quadratic form on vec(w) (plus the u_(−1) cross term, linear in w and in the
@@ -308,6 +349,8 @@ class QPProblem:
             self.relax_cost >= 0,
             self.relax_cost <= RELAX_SCALE,
         ]
+        for first, rest, _ in band:
+            constraints += [first, rest]
         if self.tail_cost is not None:
             constraints.append(self.tail_cost >= 0)
         if lookahead_rows:
@@ -341,7 +384,10 @@ class QPProblem:
             **{c.id: (N, c.shape[1], "F") for c in constraints[2:6]},  # state / input bounds
             **{c.id: (N, 1, "C") for c in constraints[6:8]},  # 0 ≤ ρ ≤ 1
         }
-        for con in constraints[8:]:  # soft tail, look-ahead, safety (and the soft twin's σ)
+        for _, rest, running in band:  # running sums: S_(k) on rows k = 1 … N−2
+            self._time_layout[rest.id] = (N - 2, rest.shape[1], "F")
+            self._time_layout[running.id] = (N - 1, running.shape[1], "F")
+        for con in constraints[8 + 2 * len(band) :]:  # soft tail, look-ahead, safety (σ)
             if con.size == N * capacity:
                 self._time_layout[con.id] = (N, capacity, "C")
             elif self.tail_cost is not None and con.size == N - self.hard_steps:
