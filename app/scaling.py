@@ -407,6 +407,7 @@ def plot_scaling(report: ScalingReport, path: Path) -> Path | None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     sl = slopes(report)
@@ -429,6 +430,9 @@ def plot_scaling(report: ScalingReport, path: Path) -> Path | None:
                 label=f"{f.upper()} mean (slope {sl[f'{series}_{f}']:.2f})",
             )
             ax.loglog(x, p99, "x--", color=color, alpha=0.6, label=f"{f.upper()} p99")
+            if series == "horizon":  # the horizons themselves as ticks
+                ax.set_xticks(x, [f"{v:g}" for v in x])
+                ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         if series == "horizon" and report.cases:
             budget = report.cases[0].budget_ms
             ax.axhline(budget, color="gray", lw=0.8, ls=":", label="T_c·Δt")
