@@ -99,6 +99,7 @@ class ScalingCase:
     first_ms: float
     mean_ms: float
     p99_ms: float
+    cpu_ms: float  # mean CPU time (this process) of a control step with a replan
     linearize_ms: float
     solver_ms: float
     osqp_iters: float
@@ -233,11 +234,14 @@ def run_scaling_case(
     timer = SolverTimer()
     solver_s: list[float] = []
     iters: list[int] = []
+    cpu_s: list[float] = []
     with timer.active():
         for _ in range(steps):
             before, n_iter, n_rep = timer.total, len(timer.iterations), len(sim.log.replans)
+            cpu0 = time.process_time()
             sim.step()
             if len(sim.log.replans) > n_rep:
+                cpu_s.append(time.process_time() - cpu0)
                 solver_s.append(timer.total - before)
                 iters.append(sum(timer.iterations[n_iter:]))
             if sim.log.steps_to_goal is not None:
@@ -266,6 +270,7 @@ def run_scaling_case(
         first_ms=1e3 * float(replans[0]["time_s"]) if replans else math.nan,
         mean_ms=float(times.mean()) if times.size else math.nan,
         p99_ms=float(np.percentile(times, 99)) if times.size else math.nan,
+        cpu_ms=1e3 * float(np.mean(cpu_s[timed])) if cpu_s else math.nan,
         linearize_ms=float(lin.mean()) if lin.size else math.nan,
         solver_ms=1e3 * float(np.mean(solver_s[timed])) if solver_s else math.nan,
         osqp_iters=float(np.mean(iters[timed])) if iters else math.nan,
@@ -335,6 +340,8 @@ def slopes(report: ScalingReport) -> dict[str, float]:
         a = _series(report, "agents", f)
         out[f"horizon_{f}"] = loglog_slope([c.N for c in h], [c.mean_ms for c in h])
         out[f"agents_{f}"] = loglog_slope([c.candidate_rows for c in a], [c.mean_ms for c in a])
+        out[f"horizon-cpu_{f}"] = loglog_slope([c.N for c in h], [c.cpu_ms for c in h])
+        out[f"agents-cpu_{f}"] = loglog_slope([c.candidate_rows for c in a], [c.cpu_ms for c in a])
     return out
 
 
@@ -347,8 +354,8 @@ def _fmt(x: float | None, digits: int = 2) -> str:
 HEADER = (
     "series", "form.", "N", "ellipsoids", "safety rows (max)", "OSQP vars / rows / nnz A",
     "build ms", "build peak MB", "RSS MB", "first ms", "mean ms", "×base", "p99 ms",
-    "p99 / T_c·Δt", "linearize ms", "solver ms", "OSQP iters", "Clarabel solves", "passes",
-    "steps", "fallbacks", "max SI",
+    "p99 / T_c·Δt", "CPU ms", "linearize ms", "solver ms", "OSQP iters", "Clarabel solves",
+    "passes", "steps", "fallbacks", "max SI",
 )  # fmt: skip
 
 
@@ -365,7 +372,8 @@ def table_rows(report: ScalingReport) -> list[list[str]]:
                         f"{c.n_variables} / {c.n_constraints} / {c.nnz_A}",
                         _fmt(c.build_ms, 0), _fmt(c.build_peak_mb, 1), _fmt(c.rss_mb, 0),
                         _fmt(c.first_ms, 1), _fmt(c.mean_ms), _fmt(c.mean_ms / base),
-                        _fmt(c.p99_ms), _fmt(c.p99_ms / c.budget_ms), _fmt(c.linearize_ms),
+                        _fmt(c.p99_ms), _fmt(c.p99_ms / c.budget_ms), _fmt(c.cpu_ms),
+                        _fmt(c.linearize_ms),
                         _fmt(c.solver_ms), _fmt(c.osqp_iters, 0), str(c.clarabel_solves),
                         _fmt(c.passes), f"{c.n_steps}" + (" (goal)" if c.reached_goal else ""),
                         str(c.fallbacks), _fmt(c.max_si, 3),
@@ -385,17 +393,22 @@ def render_markdown(report: ScalingReport, plot: Path | None = None) -> str:
         "",
         f"Base scenario {cfg.scenario}; every run capped at {cfg.steps} control steps; spheres "
         f"seed {cfg.seed}; whole bench {report.wall_s:.0f} s. Statistics leave out the first "
-        "replan (its time is *first ms*); *×base* = mean over the series' first row.",
+        "replan (its time is *first ms*); *×base* = mean over the series' first row; *CPU ms* = "
+        "this process's CPU time per replan step (less sensitive than wall time to a loaded "
+        "machine).",
         "",
         "| " + " | ".join(HEADER) + " |",
         "| " + " | ".join("---" for _ in HEADER) + " |",
     ]
     lines += ["| " + " | ".join(r) + " |" for r in table_rows(report)]
-    lines += ["", "Fitted log–log slopes of the mean replan time:", ""]
-    for key, value in slopes(report).items():
-        series, f = key.split("_")
-        against = "N" if series == "horizon" else "safety rows (2 N_e N_o N)"
-        lines.append(f"- {series} series, {f.upper()}: {_fmt(value)} (against {against})")
+    lines += ["", "Fitted log–log slopes of the mean replan time (wall; CPU):", ""]
+    sl = slopes(report)
+    for f in cfg.formulations:
+        for series, against in (("horizon", "N"), ("agents", "safety rows (2 N_e N_o N)")):
+            wall, cpu = sl[f"{series}_{f}"], sl[f"{series}-cpu_{f}"]
+            lines.append(
+                f"- {series} series, {f.upper()}: {_fmt(wall)}; CPU {_fmt(cpu)} (against {against})"
+            )
     if plot is not None:
         lines += ["", f"![scaling]({plot.name})"]
     return "\n".join(lines) + "\n"
