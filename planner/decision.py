@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from planner.agents import AgentPrediction
-from planner.qp import BANDED_FROM, PAD_RHS, QPProblem, QPWeights
+from planner.qp import LONG_HORIZON, PAD_RHS, QPProblem, QPWeights
 from planner.robot import Robot
 from planner.safety import SafetyParams, SafetyTerms, evaluate
 
@@ -607,7 +607,7 @@ class DecisionMaker:
         if cfg.formulation == "qps":
             self._shift_selection()
         self._shift_margin()
-        if self.prev is not None and cfg.N > BANDED_FROM:  # long horizons (planner.qp):
+        if self.prev is not None and cfg.N > LONG_HORIZON:  # long horizons (planner.qp):
             self.qp.shift_warm_start(cfg.Tc)  # the solver's warm start moves with the plan
         z_lin = self.linearization_point(z0)
         eps = cfg.epsilon

@@ -39,9 +39,9 @@ LOOKAHEAD_PENALTY = 1e3
 # optimum keeps the tail whenever the hard steps allow it (an exact penalty), but a prediction
 # that makes the far end infeasible no longer makes the whole QP infeasible (docs/scaling.md).
 TAIL_PENALTY = 1e3
-# Horizons longer than this write J_p's sums over the horizon as running sums (QPProblem(banded=)):
-# the shipped horizons (12, 16) keep the dissertation's dense form, and their results.
-BANDED_FROM = 16
+# Horizons longer than this are warm-started shifted by T_c (QPProblem.shift_warm_start, called
+# by planner.decision): the shipped horizons (12, 16) solve exactly as before.
+LONG_HORIZON = 16
 # ADMM tolerances with polishing (which recovers the exact active-set solution when it succeeds);
 # every plan is verified on the true SI and the bounds afterwards anyway (planner.decision).
 # Measured over the 16 runs of the scenario matrix (4 scenarios x QP/QPS x candidates 1/2), with
@@ -224,9 +224,10 @@ class QPProblem:
             problem of (4.37) itself.
         banded: write the sums Σ_k J_k q̇_(k) of (4.24), (4.31), (4.32) as running sums, one
             equality row per step (:func:`_running_sum`), instead of one dense row over the
-            whole horizon. The same problem; its KKT matrix stays banded in time, so an
-            interior-point iteration (the Clarabel backup) costs O(N) instead of growing
-            superlinearly. ``None``: for N > BANDED_FROM.
+            whole horizon: the same problem, its KKT matrix banded in time. Off by default:
+            on itri_hrc at N = 48 its extra variables and rows made the Clarabel backups
+            slower (89 against 47 ms CPU per replan) and at N = 24 OSQP needed fewer iterations
+            (206 against 267) for the same CPU time (docs/scaling.md).
     """
 
     def __init__(
@@ -242,7 +243,7 @@ class QPProblem:
         q_only: int = 0,
         lookahead_rows: int = 0,
         hard_steps: int | None = None,
-        banded: bool | None = None,
+        banded: bool = False,
     ) -> None:
         if not 0 <= q_only <= capacity:
             raise ValueError(f"q_only = {q_only} must lie in [0, capacity = {capacity}]")
@@ -281,7 +282,7 @@ class QPProblem:
         self.params = p
 
         z, w = self.z, self.w
-        self.banded = N > BANDED_FROM if banded is None else bool(banded)
+        self.banded = bool(banded)
         band: list[tuple[cp.Constraint, cp.Constraint, cp.Variable]] = []
         if self.banded:  # the same sums as running sums, one step per row (_running_sum)
             e_p = _running_sum(p["a_pe"], p["B_pe"], z, n, dt, band)
@@ -538,7 +539,10 @@ _STATUS = {
 
 
 _USABLE = ("optimal", "optimal_inaccurate", "user_limit")  # statuses whose x is handed on
-_NEEDS_BACKUP = ("optimal_inaccurate", "user_limit", "solver_error")  # OSQP did not converge
+# OSQP did not converge, or its infeasibility certificate is inaccurate: on long horizons (N = 100
+# on two_link_hrc) the ill-conditioned QPs gave "primal infeasible inaccurate" for QPs that
+# Clarabel solves, and every replan fell back; no shipped run ever returned it (none fell back)
+_NEEDS_BACKUP = ("optimal_inaccurate", "user_limit", "solver_error", "infeasible_inaccurate")
 _CLARABEL_STATUS = {
     "Solved": "optimal",
     "AlmostSolved": "optimal_inaccurate",
@@ -682,8 +686,8 @@ class CompiledOSQP:
         When OSQP ends without converging (its iteration budget spent, or "solved inaccurate")
         and time is left, the same data are solved by Clarabel, and OSQP is warm-started from
         that solution. While Clarabel's last solution has active coupled rows (see
-        ACTIVE_DUAL) the next solve goes to Clarabel directly. OSQP's infeasibility
-        certificates are trusted.
+        ACTIVE_DUAL) the next solve goes to Clarabel directly. OSQP's accurate infeasibility
+        certificates are trusted; an inaccurate one goes to Clarabel.
         """
         t_start = time.perf_counter()
         P, q, A, lower, upper = self.problem_data()
