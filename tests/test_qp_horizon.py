@@ -113,3 +113,28 @@ def test_shift_warm_start_moves_primal_and_duals_by_steps() -> None:
     np.testing.assert_array_equal(Y2, Y[k])
     assert c._pending is not None  # the next OSQP solve starts from it
     assert qp.solve() in ("optimal", "optimal_inaccurate")
+
+
+def test_an_inaccurate_infeasibility_certificate_goes_to_the_backup(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """OSQP's "primal infeasible inaccurate" is checked by Clarabel (a feasible QP: solved);
+    an accurate certificate is still trusted."""
+    from planner.qp import CompiledOSQP
+
+    qp = _problem(4)
+    qp.compile()
+    reference = _problem(4)
+    assert _solve(reference) == "optimal"
+    for osqp_status, expected in (
+        ("infeasible_inaccurate", "optimal"),
+        ("infeasible", "infeasible"),
+    ):
+        qp.reset()
+        monkeypatch.setattr(CompiledOSQP, "_osqp", lambda self, *a, s=osqp_status: (s, None))
+        assert qp.solve() == expected
+        if expected == "optimal":
+            assert qp._compiled.backup_solves == 1
+            np.testing.assert_allclose(qp.z.value, reference.z.value, atol=1e-5)  # u = w/Δt: ×100
+        else:
+            assert qp._compiled.backup_solves == 0 and qp.u.value is None
