@@ -25,7 +25,7 @@ import numpy as np
 
 from planner.agents import AgentPrediction, PredictionSet
 from planner.prediction_set import momentum_set_margin
-from planner.qp import PAD_RHS, QPProblem, QPWeights
+from planner.qp import LONG_HORIZON, PAD_RHS, QPProblem, QPWeights
 from planner.robot import LinkState, Robot
 from planner.safety import SafetyParams, SafetyTerms, evaluate
 
@@ -82,6 +82,10 @@ class PlannerConfig:
             a Clarabel backup its time, :data:`planner.qp.BACKUP_COST_ITERS`); once it is
             spent no further pass starts and the evasive solve is skipped, so a late replan
             ends with the best verified plan or a fallback instead of overrunning.
+        hard_steps: a horizon longer than this keeps its safety rows hard on the first
+            ``hard_steps`` steps only: later steps are soft (:data:`planner.qp.TAIL_PENALTY`)
+            and a plan is verified on the hard steps (docs/scaling.md). The default, 16, is the
+            longest shipped horizon (0.16 s): N ≤ 16 plans exactly as before.
     """
 
     dt: float
@@ -99,6 +103,7 @@ class PlannerConfig:
     lookahead_steps: int = 0
     lookahead_samples: int = 4
     deadline_s: float | None = None
+    hard_steps: int = 16
 
 
 @dataclass(frozen=True)
@@ -353,12 +358,16 @@ class DecisionMaker:
         r, c = self.robot, self.config
         qp = QPProblem(
             n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=cap_d + cap_m, weights=c.weights,
-            q_only=cap_d, lookahead_rows=self.n_lookahead,
+            q_only=cap_d, lookahead_rows=self.n_lookahead, hard_steps=self._hard_steps(),
         )  # fmt: skip
         qp.params["u_lo"].value = -r.acc_limit
         qp.params["u_hi"].value = r.acc_limit
         qp.compile()  # canonicalised here, not inside the first replan
         return qp
+
+    def _hard_steps(self) -> int:
+        """Steps whose safety rows are hard and verified: min(N, hard_steps)."""
+        return max(1, min(self.config.N, self.config.hard_steps))
 
     def _build_soft(self, cap_d: int, cap_m: int) -> QPProblem:
         """The soft-constrained twin of the QP (the evasive fallback), compiled up front: its
@@ -367,6 +376,7 @@ class DecisionMaker:
         soft = QPProblem(
             n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=cap_d + cap_m, weights=c.weights,
             soft_penalty=SOFT_PENALTY, q_only=cap_d, lookahead_rows=self.n_lookahead,
+            hard_steps=self._hard_steps(),
         )  # fmt: skip
         soft.params["u_lo"].value = -r.acc_limit
         soft.params["u_hi"].value = r.acc_limit
@@ -683,6 +693,8 @@ class DecisionMaker:
         if cfg.formulation == "qps":
             self._shift_selection()
         self._shift_margin()
+        if self.prev is not None and cfg.N > LONG_HORIZON:  # long horizons (planner.qp):
+            self.qp.shift_warm_start(cfg.Tc)  # the solver's warm start moves with the plan
         z_lin = self.linearization_point(z0)
         eps = cfg.epsilon
         p = self.qp.params
@@ -818,7 +830,8 @@ class DecisionMaker:
         z = rollout(z0, u, self.config.dt)  # exact states of the inputs (no solver tolerance)
         g = self.true_rows(z, pred)
         inside = np.all((z >= self.z_lo) & (z <= self.z_hi)) and np.all(np.isfinite(g))
-        worst = (float(g.max()) if g.size else 0.0) if inside else float("inf")
+        hard = g[: self._hard_steps()]  # a soft tail (hard_steps < N) is not verified
+        worst = (float(hard.max()) if hard.size else 0.0) if inside else float("inf")
         return z, u, worst, g
 
     def _fallback(

@@ -33,6 +33,15 @@ RELAX_PENALTY = 1e3  # price of giving up a whole step's back-off
 RELAX_SCALE = float(np.sqrt(RELAX_PENALTY))  # the solver's variable is RELAX_SCALE·ρ_k
 # price per unit of violated look-ahead row (rows normalised by their gradient: ≈ rad of q_(N))
 LOOKAHEAD_PENALTY = 1e3
+# Soft tail of a long horizon (QPProblem(hard_steps=K) with K < N): every safety row of a step
+# k ≥ K may be violated by that step's τ_k ≥ 0 at the L1 price TAIL_PENALTY·τ_k (rows normalised:
+# τ ≈ rad). The price is that of the look-ahead rows: large against the objective, so an
+# optimum keeps the tail whenever the hard steps allow it (an exact penalty), but a prediction
+# that makes the far end infeasible no longer makes the whole QP infeasible (docs/scaling.md).
+TAIL_PENALTY = 1e3
+# Horizons longer than this are warm-started shifted by T_c (QPProblem.shift_warm_start, called
+# by planner.decision): the shipped horizons (12, 16) solve exactly as before.
+LONG_HORIZON = 16
 # ADMM tolerances with polishing (which recovers the exact active-set solution when it succeeds);
 # every plan is verified on the true SI and the bounds afterwards anyway (planner.decision).
 # Measured over the 16 runs of the scenario matrix (4 scenarios x QP/QPS x candidates 1/2), with
@@ -147,6 +156,52 @@ class QPWeights:
     k_q: float = 0.0
 
 
+def _soft_tail(
+    g_z: cp.Expression, N: int, capacity: int, hard_steps: int
+) -> tuple[cp.Expression, cp.Variable]:
+    """g_z − τ on every row of the steps k ≥ hard_steps (one τ_k per step, shared by its rows):
+    the soft tail of :class:`QPProblem`. The solver's variable is τ_cost = TAIL_PENALTY·τ at unit
+    price (as for ρ and σ_T), entered through one constant sparse matrix (one entry per row)."""
+    tail = N - hard_steps
+    tail_cost = cp.Variable(tail, name="tail_cost")
+    rows = np.arange(hard_steps * capacity, N * capacity)
+    cols = np.repeat(np.arange(tail), capacity)
+    E = sp.csc_matrix(
+        (np.full(len(rows), 1.0 / TAIL_PENALTY), (rows, cols)), shape=(N * capacity, tail)
+    )
+    return g_z - E @ tail_cost, tail_cost
+
+
+def _running_sum(
+    a: cp.Expression,
+    B: cp.Expression,
+    z: cp.Variable,
+    n: int,
+    dt: float,
+    band: list[tuple[cp.Constraint, cp.Constraint, cp.Variable]],
+) -> cp.Expression:
+    """a + Δt Σ_(k=1)^(N−1) B_k q̇_(k) (B = [B_1, …, B_(N−1)], (m, (N−1) n)) as the last entry
+    of a running sum S_(k) = S_(k−1) + Δt B_k q̇_(k), S_(0) = a: a variable S (N−1, m) and
+    equality rows that each touch one step. Appends (first row, other rows, S) to ``band``."""
+    N = z.shape[0]
+    m = a.shape[0]
+    S = cp.Variable((N - 1, m), name="running_sum")
+    terms = cp.vstack([B[:, k * n : (k + 1) * n] @ z[k, n:] for k in range(N - 1)])
+    first = S[0] == a + dt * terms[0]
+    rest = S[1:] == S[:-1] + dt * terms[1:]
+    band.append((first, rest, S))
+    return S[N - 2]
+
+
+def _shift_block(steps: int, inner: int, order: str, shift: int) -> np.ndarray:
+    """For a block of ``steps`` × ``inner`` entries flattened in ``order`` ("C": step-major,
+    "F": column-major), the old position of each new entry when step k takes the old step
+    min(k + shift, steps − 1)."""
+    k = np.minimum(np.arange(steps) + shift, steps - 1)
+    old = np.arange(steps * inner).reshape((steps, inner), order=order)  # old[k, j]: position
+    return old[k].reshape(-1, order=order)
+
+
 class QPProblem:
     """Problem (4.37) for a robot with n joints in an m-dimensional task space.
 
@@ -167,6 +222,16 @@ class QPProblem:
         lookahead_rows: rows G_T q_(N) ≤ h_T + σ_T on the last planned position, soft with the
             L1 price LOOKAHEAD_PENALTY·Σσ_T (planner.decision: the distance the robot, parked
             there, would keep from the agents extrapolated past the horizon). 0: none.
+        hard_steps: the safety rows of the first ``hard_steps`` steps are hard; those of every
+            later step k read G_k z_(k) ≤ h_k + τ_k with one slack τ_k ≥ 0 per step at the L1
+            price TAIL_PENALTY·τ_k (:data:`TAIL_PENALTY`). ``None`` (or ≥ N): all hard, the
+            problem of (4.37) itself.
+        banded: write the sums Σ_k J_k q̇_(k) of (4.24), (4.31), (4.32) as running sums, one
+            equality row per step (:func:`_running_sum`), instead of one dense row over the
+            whole horizon: the same problem, its KKT matrix banded in time. Off by default:
+            on itri_hrc at N = 48 its extra variables and rows made the Clarabel backups
+            slower (89 against 47 ms CPU per replan) and at N = 24 OSQP needed fewer iterations
+            (206 against 267) for the same CPU time (docs/scaling.md).
     """
 
     def __init__(
@@ -181,11 +246,14 @@ class QPProblem:
         soft_penalty: float | None = None,
         q_only: int = 0,
         lookahead_rows: int = 0,
+        hard_steps: int | None = None,
+        banded: bool = False,
     ) -> None:
         if not 0 <= q_only <= capacity:
             raise ValueError(f"q_only = {q_only} must lie in [0, capacity = {capacity}]")
         self.n, self.m, self.N, self.dt, self.capacity = n, m, N, dt, capacity
         self.q_only = q_only
+        self.hard_steps = N if hard_steps is None else max(0, min(int(hard_steps), N))
         self.weights = weights
         A, B = discrete_model(n, dt)
         Bw = B / dt  # z_(k+1) = A_d z_(k) + (B_d / Δt) w_(k)
@@ -218,12 +286,23 @@ class QPProblem:
         self.params = p
 
         z, w = self.z, self.w
-        qd_mid = cp.reshape(z[: N - 1, n:], ((N - 1) * n,), order="C")  # q̇_(1) … q̇_(N−1)
-        e_p = p["a_pe"] + dt * (p["B_pe"] @ qd_mid)  # (4.24)
+        self.banded = bool(banded)
+        band: list[tuple[cp.Constraint, cp.Constraint, cp.Variable]] = []
+        if self.banded:  # the same sums as running sums, one step per row (_running_sum)
+            e_p = _running_sum(p["a_pe"], p["B_pe"], z, n, dt, band)
+        else:
+            qd_mid = cp.reshape(z[: N - 1, n:], ((N - 1) * n,), order="C")  # q̇_(1) … q̇_(N−1)
+            e_p = p["a_pe"] + dt * (p["B_pe"] @ qd_mid)  # (4.24)
         cost = weights.k_p * cp.sum_squares(e_p)  # (4.28)
         if orientation:
-            e_n = p["a_pn"] - p["a_pe"] + dt * ((p["B_pn"] - p["B_pe"]) @ qd_mid)  # (4.31)
-            e_s = p["a_ps"] - p["a_pe"] + dt * ((p["B_ps"] - p["B_pe"]) @ qd_mid)  # (4.32)
+            a_n, B_n = p["a_pn"] - p["a_pe"], p["B_pn"] - p["B_pe"]
+            a_s, B_s = p["a_ps"] - p["a_pe"], p["B_ps"] - p["B_pe"]
+            if self.banded:
+                e_n = _running_sum(a_n, B_n, z, n, dt, band)
+                e_s = _running_sum(a_s, B_s, z, n, dt, band)
+            else:
+                e_n = a_n + dt * (B_n @ qd_mid)  # (4.31)
+                e_s = a_s + dt * (B_s @ qd_mid)  # (4.32)
             cost += weights.k_p * weights.k_pns * (cp.sum_squares(e_n) + cp.sum_squares(e_s))
         # (4.12) with u = w / Δt: Σ_k ‖w_(k) − w_(k−1)‖², w_(−1) = Δt u_(−1). Written as one
         # constant quadratic form on vec(w) (plus the u_(−1) cross term, linear in w and in the
@@ -262,6 +341,11 @@ class QPProblem:
         self.relax_cost = cp.Variable(N, name="relax_cost")
         self.relax = self.relax_cost / RELAX_SCALE
         g_z = g_z - cp.hstack([self.backoff[k] * self.relax[k] for k in range(N)])
+        self.tail_cost: cp.Variable | None = None
+        if self.hard_steps < N:
+            g_z, tail_cost = _soft_tail(g_z, N, capacity, self.hard_steps)
+            self.tail_cost = tail_cost
+            cost += cp.sum(tail_cost)
         cost += (RELAX_PENALTY / RELAX_SCALE) * cp.sum(self.relax_cost)
         constraints = [
             z[0] == A @ p["z0"] + Bw @ w[0],  # (4.10b), k = 0
@@ -273,6 +357,10 @@ class QPProblem:
             self.relax_cost >= 0,
             self.relax_cost <= RELAX_SCALE,
         ]
+        for first, rest, _ in band:
+            constraints += [first, rest]
+        if self.tail_cost is not None:
+            constraints.append(self.tail_cost >= 0)
         if lookahead_rows:
             p["G_T"] = cp.Parameter((lookahead_rows, n), name="G_T")
             p["h_T"] = cp.Parameter(lookahead_rows, name="h_T")
@@ -294,6 +382,59 @@ class QPProblem:
         self._compiled: CompiledOSQP | None = None
         self.safety_constraint = constraints[-1]
         assert self.problem.is_dpp()
+        # How each variable and constraint is laid out in time (:meth:`shift_warm_start`): id ->
+        # (steps, entries per step, flattening order); ids not listed do not move.
+        self._time_layout: dict[int, tuple[int, int, str]] = {
+            self.z.id: (N, 2 * n, "F"),  # CVXPY flattens matrices column-major
+            self.w_flat.id: (N, n, "C"),
+            self.relax_cost.id: (N, 1, "C"),
+            constraints[1].id: (N - 1, 2 * n, "F"),  # dynamics k = 1 … N−1
+            **{c.id: (N, c.shape[1], "F") for c in constraints[2:6]},  # state / input bounds
+            **{c.id: (N, 1, "C") for c in constraints[6:8]},  # 0 ≤ ρ ≤ 1
+        }
+        for _, rest, running in band:  # running sums: S_(k) on rows k = 1 … N−2
+            self._time_layout[rest.id] = (N - 2, rest.shape[1], "F")
+            self._time_layout[running.id] = (N - 1, running.shape[1], "F")
+        for con in constraints[8 + 2 * len(band) :]:  # soft tail, look-ahead, safety (σ)
+            if con.size == N * capacity:
+                self._time_layout[con.id] = (N, capacity, "C")
+            elif self.tail_cost is not None and con.size == N - self.hard_steps:
+                self._time_layout[con.id] = (N - self.hard_steps, 1, "C")
+        if self.tail_cost is not None:
+            self._time_layout[self.tail_cost.id] = (N - self.hard_steps, 1, "C")
+        if soft_penalty is not None:
+            self._time_layout[sigma_cost.id] = (N, capacity, "C")
+        self._shift_index: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def shift_warm_start(self, steps: int) -> None:
+        """Move the solver's warm start (its last primal and dual solution) ``steps`` steps
+        earlier in time, the last step repeated: the next solve starts a new replan, T_c steps
+        later, whose step k is the last one's step k + T_c (as for the linearisation point).
+
+        A warm start from the unshifted solution is off by T_c steps everywhere; on a long
+        horizon ADMM then needs many more iterations (docs/scaling.md).
+        """
+        if self._compiled is None or steps <= 0:
+            return
+        if steps not in self._shift_index:
+            prog = self._compiled.prog
+            ix = np.arange(prog.x.size)
+            for var in self._compiled.variables:
+                layout = self._time_layout.get(var.id)
+                if layout is not None:
+                    start = prog.var_id_to_col[var.id]
+                    ix[start : start + var.size] = start + _shift_block(*layout, steps)
+            iy = np.arange(self._compiled.n_rows)
+            start = 0
+            for con in prog.constraints:
+                layout = self._time_layout.get(con.id)
+                if layout is not None:
+                    iy[start : start + con.size] = start + _shift_block(*layout, steps)
+                start += con.size
+            if start != self._compiled.n_rows:  # not OSQP's row order: leave the duals
+                iy = np.arange(self._compiled.n_rows)
+            self._shift_index[steps] = (ix, iy)
+        self._compiled.shift(*self._shift_index[steps])
 
     @property
     def safety_params(self) -> list[cp.Parameter]:
@@ -405,7 +546,10 @@ _STATUS = {
 
 
 _USABLE = ("optimal", "optimal_inaccurate", "user_limit")  # statuses whose x is handed on
-_NEEDS_BACKUP = ("optimal_inaccurate", "user_limit", "solver_error")  # OSQP did not converge
+# OSQP did not converge, or its infeasibility certificate is inaccurate: on long horizons (N = 100
+# on two_link_hrc) the ill-conditioned QPs gave "primal infeasible inaccurate" for QPs that
+# Clarabel solves, and every replan fell back; no shipped run ever returned it (none fell back)
+_NEEDS_BACKUP = ("optimal_inaccurate", "user_limit", "solver_error", "infeasible_inaccurate")
 _CLARABEL_STATUS = {
     "Solved": "optimal",
     "AlmostSolved": "optimal_inaccurate",
@@ -495,9 +639,26 @@ class CompiledOSQP:
         self._time_limit = 0.0  # OSQP's time_limit setting now in force (0: none)
         self._stalled = False  # Clarabel's last solution rides coupled rows: Clarabel again
         self._x_last: np.ndarray | None = None  # the last usable solution (any solver)
+        self._y_last: np.ndarray | None = None  # ... and its dual (OSQP's sign convention)
+        self._pending: tuple[np.ndarray, np.ndarray] | None = None  # OSQP's next warm start
         self.backup_rounds = 0  # Clarabel solves of the backups so far (≥ backup_solves)
         self._backup_s: float | None = None  # what a backup costs (s), see BACKUP_COST_ITERS
         self._iteration_s = 0.0  # OSQP's last solve time per iteration (s)
+
+    @property
+    def n_rows(self) -> int:
+        """Rows of OSQP's A (equalities first)."""
+        return self._n_rows
+
+    def shift(self, ix: np.ndarray, iy: np.ndarray) -> None:
+        """Permute the last solution (x ← x[ix], y ← y[iy]): the next OSQP solve is
+        warm-started from it, the backup's row selection refers to it."""
+        if self._x_last is None:
+            return
+        self._x_last = self._x_last[ix]
+        if self._y_last is not None and self.solver is not None:
+            self._y_last = self._y_last[iy]
+            self._pending = (self._x_last, self._y_last)
 
     def _vector(self) -> np.ndarray:
         prog = self.prog
@@ -532,8 +693,8 @@ class CompiledOSQP:
         When OSQP ends without converging (its iteration budget spent, or "solved inaccurate")
         and time is left, the same data are solved by Clarabel, and OSQP is warm-started from
         that solution. While Clarabel's last solution has active coupled rows (see
-        ACTIVE_DUAL) the next solve goes to Clarabel directly. OSQP's infeasibility
-        certificates are trusted.
+        ACTIVE_DUAL) the next solve goes to Clarabel directly. OSQP's accurate infeasibility
+        certificates are trusted; an inaccurate one goes to Clarabel.
         """
         t_start = time.perf_counter()
         P, q, A, lower, upper = self.problem_data()
@@ -572,6 +733,9 @@ class CompiledOSQP:
                 self._stalled = status in _USABLE and _rides(y, self._coupled)
                 if status in _USABLE and self.solver is not None:
                     self.solver.warm_start(x=x, y=y)
+                    self._pending = None
+                if status in _USABLE:
+                    self._y_last = y
         # An unconverged iterate is still returned: the caller verifies every candidate plan
         # on the true SI and the bounds, so a usable iterate is not thrown away.
         if status in _USABLE and x is not None:
@@ -595,6 +759,9 @@ class CompiledOSQP:
             self.solver = solver  # only once setup succeeded
         else:
             self.solver.update(q=q, l=lower, u=upper, Ax=A.data)
+            if self._pending is not None:
+                self.solver.warm_start(x=self._pending[0], y=self._pending[1])
+        self._pending = None
         if limit != self._time_limit:
             self.solver.update_settings(time_limit=limit)
             self._time_limit = limit
@@ -607,7 +774,10 @@ class CompiledOSQP:
         self._iteration_s = float(res.info.solve_time) / max(self.last_iterations, 1)
         self.last_solver = "osqp"
         x = res.x if np.all(np.isfinite(res.x)) else None
-        return _STATUS.get(res.info.status, "solver_error"), x
+        status = _STATUS.get(res.info.status, "solver_error")
+        if x is not None and status in _USABLE and np.all(np.isfinite(res.y)):
+            self._y_last = res.y
+        return status, x
 
     def _backup_reserve(self) -> float:
         """Time (s) OSQP leaves to a Clarabel backup under a time limit: what the last finished
