@@ -22,7 +22,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from planner.agents import AgentPrediction, PredictionSet
-from planner.prediction_set import MotionBounds, minkowski_ball
+from planner.prediction_set import MotionBounds, extrapolated_matrices, minkowski_ball
 from planner.scenario import Scenario
 
 #: Floor of the acceleration scale a (per axis, m/s² or rad/s²) so that Q stays positive definite.
@@ -229,18 +229,15 @@ class KalmanSetEstimator:
     ) -> AgentPrediction:
         dt, h = self.dt, self.Tc * self.dt
         x, v = self.kf.update(centers)
-        n_o, m = x.shape
+        m = x.shape[-1]
         t = dt * np.arange(1, N + 1, dtype=float)[:, None]
         tg = np.minimum(t, h)
         P0 = np.asarray(matrices, dtype=float)
         if rotations is not None:
             self._rot = [*self._rot[-1:], np.asarray(rotations, dtype=float)]
-        spin = np.zeros((n_o, m, m))
-        if len(self._rot) == 2 and self.kf.initialized:
-            R1, R0 = self._rot
-            spin = (np.eye(m) - R1 @ np.swapaxes(R0, -1, -2)) / h
-        A = np.eye(m) + t[:, :, None, None] * spin[None]
-        P_nom = np.linalg.inv(A @ np.linalg.inv(P0)[None] @ np.swapaxes(A, -1, -2))
+        turned = len(self._rot) == 2 and self.kf.initialized
+        R1, R0 = self._rot if turned else (None, None)
+        P_nom = extrapolated_matrices(P0, R1, R0, t, h)
         pos_var, vel_var = self.kf.predicted_variances(dt, N)
         grow = np.minimum(np.arange(N), self.Tc - 1)  # the filter's spread until t_g, too
         pos_var, vel_var = pos_var[grow], vel_var[grow]

@@ -97,6 +97,24 @@ def _shape_trace(P: np.ndarray) -> np.ndarray:
     return np.trace(np.linalg.inv(P), axis1=-2, axis2=-1)
 
 
+def extrapolated_matrices(
+    P0: np.ndarray, R1: np.ndarray | None, R0: np.ndarray | None, t: np.ndarray, h: float
+) -> np.ndarray:
+    """Every point of each ellipsoid E(P0) extrapolated at its own estimated velocity, (N, N_o,
+    m, m) for the times t (N, 1).
+
+    A point x at time 0 was at c₋₁ + R₋₁R₀ᵀ(x − c₀) h earlier (axes R₋₁, R₀, (N_o, m, m)), so its
+    velocity estimate is affine, v̂(x) = v̂_c + (I − R₋₁R₀ᵀ)(x − c₀)/h, and the extrapolated
+    ellipsoid is the image of E(P0) under A_l = I + (t_l/h)(I − R₋₁R₀ᵀ). Without both axes: P0.
+    """
+    n_o, m = P0.shape[0], P0.shape[-1]
+    if R0 is None or R1 is None:
+        return np.broadcast_to(P0, (len(t), n_o, m, m)).copy()
+    spin = (np.eye(m) - R1 @ np.swapaxes(R0, -1, -2)) / h  # (N_o, m, m)
+    A = np.eye(m) + t[:, :, None, None] * spin[None]  # (N, N_o, m, m)
+    return np.linalg.inv(A @ np.linalg.inv(P0)[None] @ np.swapaxes(A, -1, -2))
+
+
 def task_space_set(
     history: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
     bounds: MotionBounds,
@@ -125,22 +143,11 @@ def task_space_set(
     t = dt * np.arange(1, N + 1, dtype=float)[:, None]  # (N, 1)
     t_grow = h if growth == "next_measurement" else np.inf
     tg = np.minimum(t, t_grow)  # the uncertainty grows until t_grow, then moves along
-    S0 = np.linalg.inv(P0)
     if len(history) >= 2:
         c1, _, R1 = history[-2]
         v_hat = velocity_estimate([c1, c0], h, 1)  # (4.1): the centre's mean velocity
         e_v = np.broadcast_to(velocity_error_bound(a_max, h), (n_o,))
-        eye = np.eye(m)
-        if R0 is not None and R1 is not None:
-            # point x at time 0 was at c1 + R1 R0ᵀ (x − c0): its velocity estimate is affine,
-            # v̂(x) = v̂_c + (I − R1 R0ᵀ)(x − c0)/h, so the extrapolated ellipsoid is the image
-            # of E(0) under A_l = I + (t_l/h)(I − R1 R0ᵀ)
-            spin = (eye - R1 @ np.swapaxes(R0, -1, -2)) / h  # (N_o, m, m)
-        else:
-            spin = np.zeros((n_o, m, m))
-        A = eye + t[:, :, None, None] * spin[None]  # (N, N_o, m, m)
-        S_nom = A @ S0[None] @ np.swapaxes(A, -1, -2)
-        P_nom = np.linalg.inv(S_nom)
+        P_nom = extrapolated_matrices(P0, R1, R0, t, h)
         radius = e_v[None] * tg + 0.5 * a_max[None] * tg * tg
     else:  # one measurement: the velocity is only known to be at most v_max
         v_hat = np.zeros((n_o, m))

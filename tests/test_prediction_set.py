@@ -277,3 +277,22 @@ def test_switching_the_prediction_during_a_run_rebuilds_the_estimator() -> None:
     with pytest.raises(ValueError, match="prediction"):
         sim.set_options(RunOptions(prediction="set"))
     assert sim.options.prediction == "point" and sim.noise is not None
+
+
+def test_the_kalman_filter_set_grows_with_the_noise_and_covers_the_filtered_estimate() -> None:
+    from planner.noise import NoisySimulation
+
+    sc = load_scenario("two_link_hrc")
+    radii = {}
+    for sigma in (0.002, 0.02):
+        sim = NoisySimulation(sc, RunOptions(prediction="set"), mode="kf", sigma=sigma, seed=1)
+        for _ in range(45):
+            sim.step()
+        pset = sim.prediction.set
+        assert pset is not None and np.all(np.isfinite(pset.velocity_radius))
+        k = sc.Tc - 1
+        radii[sigma] = (pset.center_radius[k].max(), pset.velocity_radius[k].max())
+        truth = sim.log.steps[-1]
+        err = np.linalg.norm(sim.prediction.centers[0] - truth.centers, axis=-1)
+        assert np.all(err <= pset.center_radius[0] + 0.05)  # the filter tracks the agents
+    assert radii[0.02][0] > radii[0.002][0] and radii[0.02][1] > radii[0.002][1]
