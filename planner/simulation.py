@@ -469,9 +469,13 @@ def violation_counts(log: RunLog, S_a: float) -> dict[str, int]:
     *Silent* (a defect): the plan that brought the robot there was verified (no fallback) and
     the agents were inside the set it assumed (with point prediction: within their declared
     bounds). *Agent-caused*: the governing replan fell back (brake, evade, kept plan), or an
-    agent left its set or its declared bounds.
+    agent left its set or its declared bounds. Of the agent-caused steps,
+    ``fallback_violations_inside`` counts those under a fallback with every agent inside its set
+    and bounds: the agents did nothing the set excludes, yet no verified plan was found (an
+    agent that could not be escaped, or the set's tail past the next measurement,
+    docs/prediction_set.md).
     """
-    silent = agent = outside = 0
+    silent = agent = outside = fallback_inside = 0
     for s in log.steps:
         inside = s.within_bounds if s.inside_set is None else s.inside_set and s.within_bounds
         outside += not inside
@@ -483,9 +487,11 @@ def violation_counts(log: RunLog, S_a: float) -> dict[str, int]:
             silent += 1
         else:
             agent += 1
+            fallback_inside += inside and not verified
     return {
         "silent_violations": silent,
         "agent_caused_violations": agent,
+        "fallback_violations_inside": fallback_inside,
         "steps_outside_bounds": outside,
     }
 

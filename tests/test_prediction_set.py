@@ -238,6 +238,7 @@ def test_violation_counts_say_who_caused_a_violation() -> None:
     assert counts == {
         "silent_violations": 2,
         "agent_caused_violations": 3,
+        "fallback_violations_inside": 1,  # the brake with the agents inside
         "steps_outside_bounds": 2,
     }
 
