@@ -1025,9 +1025,7 @@ def write_report(report: BenchReport, out: Path) -> tuple[Path, Path]:
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="about a minute: capped runs")
-    p.add_argument(
-        "--out", type=Path, default=None, help="output folder (default runs/bench, runs/scaling)"
-    )
+    p.add_argument("--out", type=Path, default=Path("runs/bench"), help="output folder")
     p.add_argument(
         "--scenarios", nargs="+", choices=SCENARIOS, default=None, help="subset of scenarios"
     )
@@ -1079,14 +1077,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return cmd_scaling(args)
     refuse_scaling_options(args)
     cfg = config_from_args(args)
-    out = Path("runs/bench") if args.out is None else args.out
-    writable_folder(out)  # before the bench, not after it
+    writable_folder(args.out)  # before the bench, not after it
 
     def say(msg: str) -> None:
         print(f"[bench] {msg}", file=sys.stderr, flush=True)
 
     report = run_bench(cfg, progress=say)
-    md, csv_path = write_report(report, out)
+    md, csv_path = write_report(report, args.out)
     print(render_markdown(report))
     print(f"wrote {md} and {csv_path}")
     return 0

@@ -569,11 +569,12 @@ def config_from_args(args: argparse.Namespace) -> ScalingConfig:
 
 
 def cmd_scaling(args: argparse.Namespace) -> int:
-    """Run the scaling bench and write its report to ``--out`` (default runs/scaling)."""
+    """Run the scaling bench and write its report (scaling.md, .csv, .json, .png) to ``--out``
+    (the bench's folder, default runs/bench: its files have other names)."""
     from app.output import writable_folder
 
     cfg = config_from_args(args)
-    out = Path("runs/scaling") if args.out is None else Path(args.out)
+    out = Path(args.out)
     writable_folder(out)
 
     def say(msg: str) -> None:
