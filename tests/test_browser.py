@@ -101,9 +101,14 @@ def _open(browser: Any, app: Any, width: int = 1400, height: int = 900) -> Any:
 
 
 def _close_notifications(page: Any) -> None:
-    for close in page.locator(".mantine-Notification-closeButton").all():
+    """Close viser's toasts (the software-WebGL warning) before a picture."""
+    buttons = page.locator(".mantine-Notification-closeButton")
+    for _ in range(3):
+        if not buttons.count():
+            return
         with contextlib.suppress(Exception):  # it went by itself
-            close.click(timeout=5_000)
+            _press(page, buttons.first)
+            wait(lambda: not buttons.count(), 10, "the notification to close")
 
 
 def _screenshot(page: Any, path: Path, tries: int = 3) -> None:
@@ -159,7 +164,7 @@ def _choose(page: Any, label: str, option: str, done: Callable[[], Any], tries: 
 def demo() -> Iterator[Any]:
     from app.server import DemoApp
 
-    app = DemoApp("two_link_hrc", host="127.0.0.1", port=0, paced=True)
+    app = DemoApp("two_link_hrc", host="127.0.0.1", port=0, paced=True, loop=True)  # as serve
     try:
         yield app
     finally:
@@ -290,10 +295,9 @@ def test_the_page_explains_itself_and_fits_a_narrow_window(
     expect(wide.get_by_text("ellipsafe: a robot arm that plans around people")).to_be_visible()
     expect(wide.get_by_text("Scenario two_link_hrc.", exact=False)).to_be_visible()
     expect(wide.get_by_text("planned end-effector path over the horizon")).to_have_count(1)
-    for label in ("S_a", "k_msi", "α"):  # labels linked to their text fields
-        field = wide.get_by_label(label, exact=True)
-        expect(field).to_have_count(1)
-        assert field.evaluate("e => e.tagName") == "INPUT"
+    fields = wait(lambda: _labelled_fields(wide), 60, "the labels linked to their fields")
+    for label in ("S_a", "k_msi", "α"):  # text fields (viser gives them no id: app.page does)
+        assert fields.get(label) == "INPUT", fields
     # the jerk plot at rest: a minimum span, not a band of rounding noise
     spans = wait(lambda: _chart_spans(wide), 20, "the charts")
     assert min(spans) >= 1.0, spans
@@ -314,6 +318,16 @@ def test_the_page_explains_itself_and_fits_a_narrow_window(
     shot = _picture(tmp_path, "screenshot_800.png")
     _screenshot(narrow, shot)
     assert shot.stat().st_size > 10_000
+
+
+def _labelled_fields(page: Any) -> dict[str, str] | None:
+    """Label text -> tag of the element its ``for`` names (None until S_a, k_msi and α have one;
+    a button group's label names none)."""
+    found = page.evaluate(
+        """() => Object.fromEntries(Array.from(document.querySelectorAll('label[for]'))
+              .map(l => [l.textContent, (document.getElementById(l.htmlFor) || {}).tagName]))"""
+    )
+    return found if found and all(found.get(k) for k in ("S_a", "k_msi", "α")) else None
 
 
 def _chart_spans(page: Any) -> list[float] | None:
