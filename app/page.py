@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import json
 import threading
+import time
 from typing import Any
 
 import viser
@@ -30,6 +31,7 @@ TITLE = "ellipsafe · robot motion planned around people"
 #: size in device pixels comes with every camera message; its ratio does not depend on the
 #: screen's pixel density. 1400 × 900 with both panels: ≈ 0.73; 800 × 900: ≈ 0.13.
 NARROW_ASPECT = 0.5
+NARROW_WATCH_S = 60.0  # s after a page connects during which a narrow scene minimises the plots
 
 _PAGE_JS = """
 document.title = %(title)s;
@@ -71,15 +73,21 @@ def prepare(server: viser.ViserServer, plot_panel: Any) -> None:
     decided: set[int] = set()
 
     def on_connect(client: viser.ClientHandle) -> None:
+        connected = time.monotonic()
+
         def on_camera(camera: Any) -> None:
+            # The first camera messages can come before the panels are docked (the whole window
+            # then looks wide): the page is watched for NARROW_WATCH_S after it connects.
             with lock:
                 if client.client_id in decided:
                     return
                 width, height = int(camera.image_width), int(camera.image_height)
                 if width <= 0 or height <= 0:
                     return  # not laid out yet
-                decided.add(client.client_id)
-            if width / height < NARROW_ASPECT:
+                narrow = width / height < NARROW_ASPECT
+                if narrow or time.monotonic() - connected > NARROW_WATCH_S:
+                    decided.add(client.client_id)
+            if narrow:
                 collapse_for(client, server, plot_panel)
 
         client.camera.on_update(on_camera)

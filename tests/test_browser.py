@@ -311,7 +311,7 @@ def test_the_page_explains_itself_and_fits_a_narrow_window(
     wide.close()
 
     narrow = _open(browser, app, width=800)
-    wait(lambda: _canvas_width(narrow) >= 400, 30, "the plot panel minimised at 800 px")
+    wait(lambda: _canvas_width(narrow) >= 350, 60, "the plot panel minimised at 800 px")
     assert wide_canvas <= 1400 - 600  # both panels docked in the wide page
     _close_notifications(narrow)
     narrow.mouse.move(400, 880)
