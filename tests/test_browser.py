@@ -218,16 +218,25 @@ def test_demo_in_a_real_browser(browser: Any, demo: Any, tmp_path: Path) -> None
     assert shot.stat().st_size > 10_000
 
 
+#: The thesis's four scenarios: every ordered pair is switched. The real arms' scenarios are each
+#: switched into and out of once (every pair of all eight would be 56 switches of URDF meshes).
+THESIS_SCENARIOS = ("two_link_hrc", "two_link_rrc", "itri_hrc", "itri_rrc")
+
+
 def test_every_scenario_switch_draws_the_simulation(browser: Any, demo: Any) -> None:
-    """A page that stays open, every ordered pair of scenarios: after each switch (made in the
-    page's dropdown) the drawn scene equals the simulation's state within 1 mm."""
+    """A page that stays open: every ordered pair of the thesis's scenarios, then every other
+    scenario in and out. After each switch (made in the page's dropdown) the drawn scene equals
+    the simulation's state within 1 mm."""
     from planner.scenario import list_scenarios
 
     app = demo
     page = _open(browser, app)
     names = list_scenarios()
-    walk = hierholzer_walk([app.scenario.name, *(n for n in names if n != app.scenario.name)])
+    core = [n for n in THESIS_SCENARIOS if n in names]
+    walk = hierholzer_walk([app.scenario.name, *(n for n in core if n != app.scenario.name)])
     assert walk[0] == app.scenario.name and len(walk) == 13  # 12 switches
+    others = [n for n in names if n not in core]
+    walk = [*walk, *others, walk[-1]] if others else walk
     pairs = set()
     for prev, name in itertools.pairwise(walk):
         _choose(page, "Scenario", name, lambda n=name: app.scenario.name == n)
@@ -244,7 +253,8 @@ def test_every_scenario_switch_draws_the_simulation(browser: Any, demo: Any) -> 
         except AssertionError:
             raise AssertionError(f"{prev} → {name}: {errors[:8]}") from None
         pairs.add((prev, name))
-    assert len(pairs) == 12
+    assert {(a, b) for a in core for b in core if a != b} <= pairs
+    assert {n for pair in pairs for n in pair} == set(names)
 
 
 def test_the_run_loops_within_5_s_of_the_goal(browser: Any) -> None:
