@@ -213,7 +213,6 @@ class Simulation:
         self.estimator: Any = self._make_estimator()
         self.decision.reset()
         self.monitor = BoundsMonitor(self.scenario)
-        self._plan_prediction: AgentPrediction | None = None
         self._prime_set_estimator()
 
     def _make_estimator(self) -> Any:
@@ -310,7 +309,6 @@ class Simulation:
         except Exception as exc:  # the loop never dies: brake and record why
             result = self._emergency(exc)
         self.plan, self.plan_offset = result, 0
-        self._plan_prediction = self.prediction
         self.log.replans.append(
             {
                 "step": self.step_index,
@@ -411,7 +409,7 @@ class Simulation:
         if self.plan is None or not self.log.replans:
             return None, None
         index = len(self.log.replans) - 1
-        pred = self._plan_prediction
+        pred = self.prediction  # the prediction the governing plan was made against
         if pred is None or pred.set is None or not 1 <= self.plan_offset <= len(pred.centers):
             return index, None
         rotations = axes_of(snapshot, self.scenario.agents, self.step_index)
