@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from planner.prediction_set import per_agent
+
 #: Relative slack of the check (rounding of the finite differences).
 BOUNDS_RTOL = 1e-6
 
@@ -62,7 +64,8 @@ class BoundsMonitor:
         joint = self.bounds.joint_space
         vmax, amax = self.bounds.max_speed, self.bounds.max_acceleration
         if not joint:  # per ellipsoid, the same bound for each of its points
-            vmax, amax = vmax[:, None], amax[:, None]
+            n = len(hist[-1])
+            vmax, amax = per_agent(vmax, n)[:, None], per_agent(amax, n)[:, None]
 
         def size(d: np.ndarray) -> np.ndarray:
             return np.abs(d) if joint else np.linalg.norm(d, axis=-1)

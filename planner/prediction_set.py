@@ -53,6 +53,13 @@ class MotionBounds:
     joint_space: bool = False
 
 
+def per_agent(values: np.ndarray, n: int) -> np.ndarray:
+    """Declared bounds for n agent ellipsoids: as declared when there is one per ellipsoid,
+    else (a model with other ellipsoids than the scenario declared) the tightest for all."""
+    values = np.asarray(values, dtype=float).reshape(-1)
+    return values.copy() if values.size == n else np.full(n, float(values.min()))
+
+
 def velocity_error_bound(a_max: np.ndarray, h: float) -> np.ndarray:
     """e_v = a_max h/2: |(x(0) − x(−h))/h − ẋ(0)| for any motion with |ẍ| ≤ a_max (the mean
     velocity over the last interval lags by at most the acceleration times half of it)."""
@@ -138,8 +145,8 @@ def task_space_set(
     h = Tc * dt
     c0, P0, R0 = history[-1]
     n_o, m = c0.shape
-    v_max = np.broadcast_to(np.asarray(bounds.max_speed, dtype=float), (n_o,))
-    a_max = np.broadcast_to(np.asarray(bounds.max_acceleration, dtype=float), (n_o,))
+    v_max = per_agent(bounds.max_speed, n_o)
+    a_max = per_agent(bounds.max_acceleration, n_o)
     t = dt * np.arange(1, N + 1, dtype=float)[:, None]  # (N, 1)
     t_grow = h if growth == "next_measurement" else np.inf
     tg = np.minimum(t, t_grow)  # the uncertainty grows until t_grow, then moves along
