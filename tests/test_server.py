@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 import urllib.request
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -590,16 +591,15 @@ def test_the_loop_waits_while_a_handle_is_held(fresh: DemoApp) -> None:
         app.set_loop(False)
 
 
-def test_drag_bounds_come_from_the_scenario_or_the_defaults() -> None:
+def test_drag_bounds_come_from_the_scenario() -> None:
     from types import SimpleNamespace
 
     from app.server import drag_bounds
 
-    assert drag_bounds(SimpleNamespace(), [0, 1]) == (2.0, 10.0)  # until the merge
     bounds = SimpleNamespace(
         max_speed=np.array([2.0, 1.6, 1.6, 2.0]), max_acceleration=np.array([10.0, 8.0, 6.0, 9.0])
     )
-    scenario = SimpleNamespace(agent_bounds=bounds)
+    scenario: Any = SimpleNamespace(agent_bounds=bounds)
     assert drag_bounds(scenario, [0, 3]) == (2.0, 9.0)
     assert drag_bounds(scenario, [1, 2, 3]) == (1.6, 6.0)  # the smallest of the group
 
