@@ -248,6 +248,9 @@ class ControlPanel:
 
         @self._guard
         def on_scenario(_: Any) -> None:
+            # a number still being typed belongs to the scenario being left: forget it before
+            # the (slow) load, or its timer, firing meanwhile, would apply it to the new one
+            self.forget_typing()
             self.actions.select_scenario(str(self.scenario.value))
 
         @self._guard
@@ -491,6 +494,12 @@ class ControlPanel:
         finally:
             self._sync.on = False
 
+    def forget_typing(self) -> None:
+        """Drop every typed number that has not settled yet (its timer then does nothing)."""
+        with self._typed_lock:
+            for key in self._typed:
+                self._typed[key] += 1
+
     def show_scenario(self, name: str, description: str) -> None:
         """The description panel of a scenario (its file's ``description``)."""
         text = " ".join(description.split()) or "(no description)"
@@ -510,7 +519,5 @@ class ControlPanel:
         self.sigma.label = f"σ ({values.sigma_unit})"
         self.set_value(self.sigma, values.sigma)
         self.set_value(self.alpha, number_text(values.alpha))
-        with self._typed_lock:  # a value still being typed does not outlive the scenario
-            for key in self._typed:
-                self._typed[key] += 1
+        self.forget_typing()  # a value still being typed does not outlive the scenario
         self._accepted = {**self._accepted_of(values), "speed": self._accepted["speed"]}

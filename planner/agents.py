@@ -26,14 +26,34 @@ class PredictionSet:
         center_radius: the true centre lies within this distance of the predicted centre,
             (N, N_o).
         velocity_radius: the true centre velocity lies within this distance of the predicted
-            velocity, (N, N_o).
+            velocity, (N, N_o); with ``velocity_generators``, within it of the zonotope they
+            span about the predicted velocity.
         max_speed: v_max of each agent ellipsoid's centre, (N_o,) (inf if not bounded).
+        velocity_generators: optional (N, N_o, m, G): the velocity deviation lies in
+            {Σ_g G_g w_g : |w_g| ≤ 1} ⊕ ball(velocity_radius), a zonotope (for a master robot,
+            one generator J_j(q̂) δq̇_j per joint: the joint box mapped through the Jacobian).
     """
 
     matrices: np.ndarray
     center_radius: np.ndarray
     velocity_radius: np.ndarray
     max_speed: np.ndarray
+    velocity_generators: np.ndarray | None = None
+
+    def first_steps(self, N: int) -> PredictionSet:
+        """The set of the first N steps."""
+        gens = None if self.velocity_generators is None else self.velocity_generators[:N]
+        return PredictionSet(
+            self.matrices[:N], self.center_radius[:N], self.velocity_radius[:N], self.max_speed,
+            gens,
+        )  # fmt: skip
+
+    def velocity_bound(self) -> np.ndarray:
+        """A radius of a ball about the predicted velocity that holds the whole velocity set,
+        (N, N_o): velocity_radius plus the generators' lengths."""
+        if self.velocity_generators is None:
+            return self.velocity_radius
+        return self.velocity_radius + np.linalg.norm(self.velocity_generators, axis=-2).sum(-1)
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.agents import AgentPrediction, PredictionSet
+from planner.agents import AgentPrediction
 from planner.prediction_set import momentum_set_margin
 from planner.qp import LONG_HORIZON, PAD_RHS, QPProblem, QPWeights
 from planner.robot import LinkState, Robot
@@ -304,7 +304,7 @@ def _first_steps(pred: AgentPrediction, N: int) -> AgentPrediction:
         return pred
     s = pred.set
     assert s is not None
-    cut = PredictionSet(s.matrices[:N], s.center_radius[:N], s.velocity_radius[:N], s.max_speed)
+    cut = s.first_steps(N)
     return dataclasses.replace(
         pred, centers=pred.centers[:N], velocities=pred.velocities[:N], set=cut
     )
@@ -553,7 +553,7 @@ class DecisionMaker:
         if pred.momentum_margin is not None:
             margin = self.robot.mass[:, None] * pred.momentum_margin[N - 1][None, :]
         if pred.set is not None:  # soft rows: the set's velocity ball at step N, parked robot
-            margin = margin + self.robot.mass[:, None] * pred.set.velocity_radius[N - 1][None, :]
+            margin = margin + self.robot.mass[:, None] * pred.set.velocity_bound()[N - 1][None, :]
         c_a, g_a, c_b, g_b = _scaled_rows(terms, sp, margin)
         b = self._scaled_bounds(1, 1)[0]  # (distance, momentum) bounds with the back-off
         c = np.stack([c_a, c_b])  # (2, S, N_e, N_o)

@@ -232,7 +232,7 @@ def joint_space_set(
     Tc: int,
     N: int,
     growth: str = "next_measurement",
-    jac_norm: object = None,
+    jac: np.ndarray | None = None,
 ) -> tuple[AgentPrediction, PredictionSet]:
     """The constant-velocity prediction (4.4)–(4.5) of a master robot and its set.
 
@@ -245,9 +245,14 @@ def joint_space_set(
     Σ_j (‖J_j(q̂)‖ + λ_max + ΔJ_j) δq_j of its predicted place and the centre velocity J(q) q̇
     within Σ_j (‖J_j(q̂)‖ + ΔJ_j) δq̇_j + Σ_j |q̂̇_j| ΔJ_j of J(q̂) q̂̇.
 
+    With the centre Jacobians ``jac`` at the predicted joints, the first sum is kept as a
+    zonotope: J(q̂)(q̇ − q̂̇) lies in {Σ_j J_j(q̂) δq̇_j w_j : |w_j| ≤ 1}, whose worst approach
+    speed along u is Σ_j |uᵀJ_j| δq̇_j instead of Σ_j ‖J_j‖ δq̇_j (about half of it, measured on
+    itri_rrc). The generators are ``velocity_generators``; ``velocity_radius`` is then the rest.
+
     Args:
-        jac_norm: ‖J_j‖ of each ellipsoid centre at the predicted joints, (N, N_e, n); None:
-            the lever arms R_jc (looser).
+        jac: centre Jacobians J_j(q̂(l)) of the ellipsoids, (N, N_e, m, n); None: the lever arms
+            R_jc stand for ‖J_j‖ and the velocity set is a ball (looser).
     """
     h = Tc * dt
     q0 = history[-1]
@@ -272,14 +277,21 @@ def joint_space_set(
     dJ = r_c.T[None] * dq.sum(axis=1)[:, None, None] + (dq @ r_c)[:, :, None]
     # ‖J_j(q̂(l))‖ (the centre's distance from axis j at the predicted joints), or the lever
     # arms themselves (configuration-independent)
-    col = r_c.T[None] + 0 * dJ if jac_norm is None else jac_norm * (r_c.T[None] > 0)
     moves = r_c.T[None] > 0
+    col = r_c.T[None] + 0 * dJ if jac is None else np.linalg.norm(jac, axis=-2) * moves
     # a point: ‖Δx‖ ≤ Σ_j (‖J_j(q̂)‖ + λ_max + ΔJ_j) δq_j along the path from q̂ to q
     radius = np.einsum("kej,kj->ke", (col + lam.T[None] + dJ) * moves, dq)
-    # the centre velocity: ‖J(q) q̇ − J(q̂) q̂̇‖ ≤ Σ_j (‖J_j(q̂)‖ + ΔJ_j) δq̇_j + Σ_j |q̂̇_j| ΔJ_j
-    vel_radius = np.einsum("kej,kj->ke", (col + dJ) * moves, dqd) + np.einsum(
+    # the centre velocity: J(q) q̇ − J(q̂) q̂̇ = J(q̂)(q̇ − q̂̇) + (J(q) − J(q̂)) q̇, so
+    # ‖·‖ ≤ Σ_j ‖J_j(q̂)‖ δq̇_j + Σ_j ΔJ_j (δq̇_j + |q̂̇_j|); the first sum as a zonotope with jac
+    rest = np.einsum("kej,kj->ke", dJ * moves, dqd) + np.einsum(
         "kej,j->ke", dJ * moves, np.abs(qd_hat)
     )
+    generators = None
+    if jac is None:
+        vel_radius = rest + np.einsum("kej,kj->ke", col * moves, dqd)
+    else:
+        generators = jac * (moves * dqd[:, None, :])[:, :, None, :]  # (N, N_e, m, n)
+        vel_radius = rest
     center_radius = np.einsum("kej,kj->ke", (col + dJ) * moves, dq)
     nominal = AgentPrediction(centers=centers, matrices=matrices, velocities=vel)
     pset = PredictionSet(
@@ -287,6 +299,7 @@ def joint_space_set(
         center_radius=center_radius,
         velocity_radius=vel_radius,
         max_speed=np.full(centers.shape[1], np.inf),
+        velocity_generators=generators,
     )
     return nominal, pset
 
@@ -338,13 +351,26 @@ class TaskSpaceSetEstimator:
 
 
 class JointSpaceSetEstimator:
-    """Prediction sets of a master robot from exact measurements of its joints."""
+    """Prediction sets of a master robot from exact measurements of its joints.
+
+    Args:
+        robot: the master's model; ``ellipsoids`` maps its joints to world ellipsoids.
+        base_rot: R_b, the rotation of the master's base in world, (m, m) (its Jacobians are
+            in the base frame); None: the identity.
+    """
 
     def __init__(
-        self, dt: float, Tc: int, bounds: MotionBounds, robot: object, ellipsoids: object
+        self,
+        dt: float,
+        Tc: int,
+        bounds: MotionBounds,
+        robot: object,
+        ellipsoids: object,
+        base_rot: np.ndarray | None = None,
     ) -> None:
         self.dt, self.Tc, self.bounds, self.ellipsoids = dt, Tc, bounds, ellipsoids
         self.robot = robot
+        self.base_rot = None if base_rot is None else np.asarray(base_rot, dtype=float)
         self.arms = lever_arms(robot)
         self._history: list[np.ndarray] = []
 
@@ -357,10 +383,11 @@ class JointSpaceSetEstimator:
         qd_hat = velocity_estimate(hist, h, 1) if len(hist) >= 2 else np.zeros_like(hist[-1])
         qs = hist[-1][None] + self.dt * np.arange(1, N + 1)[:, None] * qd_hat[None]
         jac = self.robot.link_state(qs, np.zeros_like(qs)).jac  # type: ignore[attr-defined]
+        if self.base_rot is not None:  # base frame → world
+            jac = np.einsum("ab,kebn->kean", self.base_rot, jac)
         nominal, pset = joint_space_set(
-            hist, self.bounds, self.arms, self.ellipsoids, self.dt, self.Tc, N,
-            jac_norm=np.linalg.norm(jac, axis=-2),
-        )  # fmt: skip
+            hist, self.bounds, self.arms, self.ellipsoids, self.dt, self.Tc, N, jac=jac
+        )
         return with_set(nominal, pset)
 
 
@@ -383,36 +410,52 @@ def momentum_set_margin(
 
         p/M ≤ (ẋ_c − v̂)ᵀû + ρ + ‖ẋ_c − v̂‖ κ,   κ = min(2r/D̂, 2).
 
-    Returns ρ + ‖w‖κ (w = ẋ_c − v̂), (N, N_e, N_o), and with the link Jacobians J_c (N, N_e, m,
-    n) and ∂ẋ_c/∂q its gradient with respect to z = (q, q̇), (N, N_e, N_o, 2n).
+    With velocity generators G_g (a zonotope Z ⊕ ball(ρ)), the worst of −δᵀu over the set is
+    Σ_g |uᵀG_g| + ρ, and over the uncertain direction Σ_g |uᵀG_g| ≤ Σ_g |ûᵀG_g| + κ Σ_g ‖G_g‖:
+
+        p/M ≤ (ẋ_c − v̂)ᵀû + ρ + Σ_g |ûᵀG_g| + (‖ẋ_c − v̂‖ + Σ_g ‖G_g‖) κ.
+
+    Returns that excess over (ẋ_c − v̂)ᵀû, (N, N_e, N_o), and with the link Jacobians J_c (N,
+    N_e, m, n) and ∂ẋ_c/∂q its gradient with respect to z = (q, q̇), (N, N_e, N_o, 2n).
     """
     pset = pred.set
     assert pset is not None
     rho = pset.velocity_radius[:, None, :]  # (N, 1, N_o)
     rel = pred.centers[:, None, :, :] - link_center[:, :, None, :]  # (N, N_e, N_o, m)
     D = np.linalg.norm(rel, axis=-1)
+    Dc = np.maximum(D, 1e-12)
+    u = rel / Dc[..., None]
     w = link_vel[:, :, None, :] - pred.velocities[:, None, :, :]
     wn = np.linalg.norm(w, axis=-1)
     r = pset.center_radius[:, None, :]
-    ratio = 2.0 * r / np.maximum(D, 1e-12)
+    ratio = 2.0 * r / Dc
     capped = ratio >= 2.0
     kappa = np.minimum(ratio, 2.0)
-    margin = rho + wn * kappa
+    gens = pset.velocity_generators
+    if gens is None:
+        spread = wn
+        margin = rho + wn * kappa
+    else:
+        proj = np.einsum("kjim,kimg->kjig", u, gens)  # ûᵀG_g, (N, N_e, N_o, G)
+        spread = wn + np.linalg.norm(gens, axis=-2).sum(-1)[:, None, :]
+        margin = rho + np.abs(proj).sum(-1) + spread * kappa
     if link_jac is None:
         return margin, None
     assert link_dvel_dq is not None
     what = w / np.maximum(wn, 1e-12)[..., None]  # ∂‖w‖/∂ẋ_c
-    u = rel / np.maximum(D, 1e-12)[..., None]
     # ∂‖w‖/∂q = ŵᵀ ∂ẋ_c/∂q, ∂‖w‖/∂q̇ = ŵᵀ J_c; ∂κ/∂q = (2r/D²) ûᵀ J_c (∂D/∂x_c = −û)
     d_wn_q = np.einsum("kjim,kjmn->kjin", what, link_dvel_dq)
     d_wn_qd = np.einsum("kjim,kjmn->kjin", what, link_jac)
-    d_kappa_q = np.where(capped, 0.0, 2.0 * r / np.maximum(D, 1e-12) ** 2)[..., None] * np.einsum(
+    d_kappa_q = np.where(capped, 0.0, 2.0 * r / Dc**2)[..., None] * np.einsum(
         "kjim,kjmn->kjin", u, link_jac
     )
-    grad = np.concatenate(
-        [kappa[..., None] * d_wn_q + wn[..., None] * d_kappa_q, kappa[..., None] * d_wn_qd],
-        axis=-1,
-    )
+    grad_q = kappa[..., None] * d_wn_q + spread[..., None] * d_kappa_q
+    if gens is not None:
+        # ∂/∂x_c Σ_g |ûᵀG_g| = −(a − (ûᵀa) û)ᵀ/D with a = Σ_g sign(ûᵀG_g) G_g
+        a = np.einsum("kjig,kimg->kjim", np.sign(proj), gens)
+        tangent = a - np.sum(u * a, axis=-1, keepdims=True) * u
+        grad_q = grad_q - np.einsum("kjim,kjmn->kjin", tangent / Dc[..., None], link_jac)
+    grad = np.concatenate([grad_q, kappa[..., None] * d_wn_qd], axis=-1)
     return margin, grad
 
 
@@ -422,6 +465,18 @@ def _unit_directions(m: int) -> np.ndarray:
     axes = np.eye(m)
     diag = np.array(np.meshgrid(*[[-1.0, 1.0]] * m)).reshape(m, -1).T / np.sqrt(m)
     return np.concatenate([axes, -axes, diag])
+
+
+def zonotope_distance(points: np.ndarray, generators: np.ndarray) -> np.ndarray:
+    """Distance of each point from the zonotope {G w : |w|∞ ≤ 1} about the origin, (K,), for
+    points (K, m) and generators (K, m, G): the bounded least squares min_w ‖G w − x‖."""
+    from scipy.optimize import lsq_linear
+
+    out = np.linalg.norm(points, axis=-1)
+    for i, (x, G) in enumerate(zip(points, generators, strict=True)):
+        if out[i] > 0.0 and np.any(G):
+            out[i] = float(np.linalg.norm(G @ lsq_linear(G, x, bounds=(-1.0, 1.0)).x - x))
+    return out
 
 
 def inside_set(
@@ -440,7 +495,11 @@ def inside_set(
     assert pset is not None
     k = l - 1
     c_ok = np.linalg.norm(centers - pred.centers[k], axis=-1) <= pset.center_radius[k] + tol
-    v_ok = np.linalg.norm(velocities - pred.velocities[k], axis=-1) <= pset.velocity_radius[k] + tol
+    dv = velocities - pred.velocities[k]
+    if pset.velocity_generators is None:
+        v_ok = np.linalg.norm(dv, axis=-1) <= pset.velocity_radius[k] + tol
+    else:
+        v_ok = zonotope_distance(dv, pset.velocity_generators[k]) <= pset.velocity_radius[k] + tol
     m = centers.shape[-1]
     if rotations is None:
         w, rot = np.linalg.eigh(matrices)

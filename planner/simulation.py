@@ -246,7 +246,7 @@ class Simulation:
 
             if self.options.prediction == "set":
                 return JointSpaceSetEstimator(
-                    sc.dt, sc.Tc, sc.agent_bounds, agents.robot, through_fk
+                    sc.dt, sc.Tc, sc.agent_bounds, agents.robot, through_fk, agents.base_rot
                 )
             return JointSpaceEstimator(sc.dt, sc.Tc, through_fk, mode=self.options.estimator)
         if self.options.prediction == "set":

@@ -12,12 +12,14 @@ from hypothesis import strategies as st
 from planner.agents import AgentPrediction
 from planner.bounds_check import BoundsMonitor
 from planner.prediction_set import (
+    JointSpaceSetEstimator,
     MotionBounds,
     joint_space_set,
     lever_arms,
     minkowski_ball,
     momentum_set_margin,
     task_space_set,
+    zonotope_distance,
 )
 from planner.robot import load_robot
 from planner.scenario import load_scenario
@@ -95,10 +97,15 @@ def test_task_space_set_contains_every_motion_within_bounds(seed: int) -> None:
             assert dv <= pset.velocity_radius[l - 1, 0] + 1e-12
 
 
-def test_momentum_margin_bounds_sampled_agents_and_matches_central_differences() -> None:
+@pytest.mark.parametrize("zonotope", [False, True])
+def test_momentum_margin_bounds_sampled_agents_and_matches_central_differences(
+    zonotope: bool,
+) -> None:
+    """The velocity set is a ball, or (a master robot) a zonotope of 7 generators plus a ball:
+    sampled at the zonotope's vertices and inside it."""
     robot = load_robot("itri_7dof")
     rng = np.random.default_rng(3)
-    N, n_o = 4, 3
+    N, n_o, n_g = 4, 3, 7
     q = rng.uniform(robot.q_lower, robot.q_upper, (N, robot.n)) * 0.5
     qd = rng.uniform(-1, 1, (N, robot.n))
     state = robot.link_state(q, qd)
@@ -110,6 +117,7 @@ def test_momentum_margin_bounds_sampled_agents_and_matches_central_differences()
         center_radius=rng.uniform(0.0, 0.05, (N, n_o)),
         velocity_radius=rng.uniform(0.0, 0.3, (N, n_o)),
         max_speed=np.full(n_o, 2.0),
+        velocity_generators=rng.normal(0.0, 0.05, (N, n_o, 3, n_g)) if zonotope else None,
     )
     vel = rng.uniform(-0.5, 0.5, (N, n_o, 3))
     pred = AgentPrediction(centers, pset.matrices, vel, set=pset)
@@ -121,6 +129,10 @@ def test_momentum_margin_bounds_sampled_agents_and_matches_central_differences()
     for _ in range(300):
         dc = _sphere(N * n_o, 3, rng).reshape(N, n_o, 3) * pset.center_radius[..., None]
         dv = _sphere(N * n_o, 3, rng).reshape(N, n_o, 3) * pset.velocity_radius[..., None]
+        if pset.velocity_generators is not None:  # a vertex of the zonotope, or a point in it
+            w = rng.choice([-1.0, 1.0], (N, n_o, n_g))
+            w = w if rng.random() < 0.5 else rng.uniform(-1.0, 1.0, (N, n_o, n_g))
+            dv = dv + np.einsum("kimg,kig->kim", pset.velocity_generators, w)
         r2 = (centers + dc)[:, None] - state.center[:, :, None]
         u = r2 / np.linalg.norm(r2, axis=-1, keepdims=True)
         p = np.einsum("kjim,kjim->kji", state.vel[:, :, None] - (vel + dv)[:, None], u)
@@ -179,10 +191,11 @@ def test_joint_space_set_contains_a_master_within_its_limits(seed: int) -> None:
         hist[-1][None] + dt * np.arange(1, N + 1)[:, None] * ((hist[1] - hist[0]) / dt)[None],
         np.zeros((N, n)),
     ).jac
+    jac = np.einsum("ab,kebn->kean", agents.base_rot, jac)  # the master's base is turned
     nominal, pset = joint_space_set(
-        hist, bounds, lever_arms(agents.robot), through_fk, dt, Tc, N,
-        growth="horizon", jac_norm=np.linalg.norm(jac, axis=-2),
-    )  # fmt: skip
+        hist, bounds, lever_arms(agents.robot), through_fk, dt, Tc, N, growth="horizon", jac=jac
+    )
+    assert pset.velocity_generators is not None
     for l in range(1, N + 1):
         q, qd = q_at(l * dt)
         if np.any(np.abs(qd) > qd_max):
@@ -199,10 +212,49 @@ def test_joint_space_set_contains_a_master_within_its_limits(seed: int) -> None:
             np.linalg.norm(snap_c - nominal.centers[l - 1], axis=-1)
             <= pset.center_radius[l - 1] + 1e-9
         )
+        dv = v - nominal.velocities[l - 1]
+        gens = pset.velocity_generators[l - 1]
+        assert np.all(zonotope_distance(dv, gens) <= pset.velocity_radius[l - 1] + 1e-9)
+        # the zonotope is tighter than the ball it replaces, which holds the velocity too
+        assert np.all(np.linalg.norm(dv, axis=-1) <= pset.velocity_bound()[l - 1] + 1e-9)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_the_master_estimator_bounds_its_next_step_in_the_world_frame(seed: int) -> None:
+    """JointSpaceSetEstimator (as the simulation builds it, the master's base turned by its
+    yaw): the master at the next measurement lies in the set of the first step, for random
+    motions within its declared bounds (speed capped: then the motion stops accelerating)."""
+    sc = load_scenario("itri_rrc")
+    agents, bounds = sc.agents, sc.agent_bounds
+    rng = np.random.default_rng(seed)
+    n, dt, Tc, N = agents.robot.n, sc.dt, sc.Tc, 8
+    qd_max, acc = np.asarray(bounds.max_speed), np.asarray(bounds.max_acceleration)
+    q0 = rng.uniform(agents.robot.q_lower, agents.robot.q_upper) * 0.6
+    v0 = rng.uniform(-1, 1, n) * 0.7 * qd_max
+    a = rng.choice([-1.0, 1.0], n) * acc  # the worst: every joint at its bound
+
+    def through_fk(qs: np.ndarray, qds: np.ndarray) -> tuple[np.ndarray, ...]:
+        c, P = agents.ellipsoids_from_joints(qs)
+        return c, P, agents.ellipsoid_velocities(qs, qds)
+
+    est = JointSpaceSetEstimator(dt, Tc, bounds, agents.robot, through_fk, agents.base_rot)
+    h = Tc * dt
+    for t in (-h, 0.0):
+        pred = est.predict(q0 + v0 * t + 0.5 * a * t * t, N)
+    assert pred.set is not None
+    for l in range(1, Tc + 1):
+        t = l * dt
+        q, qd = q0 + v0 * t + 0.5 * a * t * t, v0 + a * t
+        v = agents.ellipsoid_velocities(q, qd)
+        c, _ = agents.ellipsoids_from_joints(q)
         assert np.all(
-            np.linalg.norm(v - nominal.velocities[l - 1], axis=-1)
-            <= pset.velocity_radius[l - 1] + 1e-9
+            np.linalg.norm(c - pred.centers[l - 1], axis=-1) <= pred.set.center_radius[l - 1] + 1e-9
         )
+        dv = v - pred.velocities[l - 1]
+        gens = pred.set.velocity_generators
+        assert gens is not None
+        assert np.all(zonotope_distance(dv, gens[l - 1]) <= pred.set.velocity_radius[l - 1] + 1e-9)
 
 
 def test_bounds_monitor_passes_the_shipped_worker_and_flags_a_jump() -> None:

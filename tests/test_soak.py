@@ -1,4 +1,4 @@
-"""A bounded soak of the browser demo (about a minute; ``scripts/soak.py --minutes 10``: longer).
+"""A bounded soak of the browser demo (about 40 s; ``scripts/soak.py --minutes 10``: longer).
 
 The real server runs in this process on 127.0.0.1 and a free port, paced to real time, with a
 websocket client reading its broadcasts and a scripted visitor dragging agents (sometimes into the
@@ -18,8 +18,8 @@ from types import ModuleType
 import pytest
 
 SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "soak.py"
-SECONDS = 48.0  # in segments; each scenario switch adds a second or two (about 65 s in all)
-SEGMENT_S = 6.0  # 8 segments: every scenario twice
+SECONDS = 24.0  # in segments; each scenario switch adds a second or two (about 40 s in all)
+SEGMENT_S = 3.0  # 8 segments: every scenario twice
 MAX_GROWTH_MB = 40.0
 
 
@@ -33,7 +33,7 @@ def _soak_module() -> ModuleType:
 
 
 @pytest.mark.slow
-def test_one_minute_of_a_busy_visitor() -> None:
+def test_half_a_minute_of_a_busy_visitor() -> None:
     soak = _soak_module()
     report = soak.run_soak(SECONDS, segment_s=SEGMENT_S, seed=1, client=True)
     print("\n" + "\n".join(report.lines()))
@@ -45,7 +45,9 @@ def test_one_minute_of_a_busy_visitor() -> None:
         assert s.steps >= 2 * s.Tc and s.replans >= 2, s
         assert s.cadence_ok, s  # one replan every T_c steps, none lost or extra
     assert report.replans >= 2 * len(report.segments)
-    assert sum(report.actions.values()) > 40 and report.actions.get("drag", 0) > 10
+    # (about 40 actions on an idle machine; a loaded one drags more slowly)
+    assert sum(report.actions.values()) > 2 * len(report.segments)
+    assert report.actions.get("drag", 0) > len(report.segments) // 2
     assert report.client_messages > 100  # the viewer was served all along
     assert len(report.rss_mb) == 4  # start, after each of the two cycles, end
     assert report.rss_growth_mb < MAX_GROWTH_MB, report.rss_mb

@@ -94,6 +94,9 @@ def test_itri_goal_on_another_ik_branch_is_reached() -> None:
     assert summary["joint_goal_step"] is not None  # the stall happened and was taken over
     # before the attraction came on the arm had stalled short of the goal, as the issue says
     k = summary["joint_goal_step"]
+    # (the issue measured 11 mm, on the earlier main; now it stalls 46 mm short, still, for 50
+    # steps: the distance depends on the path taken, the stall itself does not)
     stalled = np.linalg.norm(log.steps[k].ee - goal)
-    assert 0.005 < stalled < 0.02
+    assert stalled > 0.01
+    assert np.ptp([np.linalg.norm(s.ee - goal) for s in log.steps[k - 50 : k]]) < 0.005
     assert np.linalg.norm(log.steps[-1].ee - goal) <= 0.01
