@@ -86,6 +86,13 @@ class PlannerConfig:
             ``hard_steps`` steps only: later steps are soft (:data:`planner.qp.TAIL_PENALTY`)
             and a plan is verified on the hard steps (docs/scaling.md). The default, 16, is the
             longest shipped horizon (0.16 s): N ≤ 16 plans exactly as before.
+        jerk_limit: bound on every joint's jerk (rad/s³), |u_(k) − u_(k−1)| ≤ jerk_limit·Δt, in
+            the QP, its evasive twin and the brake; None: unbounded (the dissertation's
+            problem, which penalises jerk through J_u (4.12) but does not bound it). The
+            default, 1500, is the envelope of the dissertation's own trajectories ("within
+            −1500 to 1500 rad/s³", section 5.2.1, Figure 5.7). Without it the fallbacks, whose
+            violation penalty outweighs J_u, switch between the acceleration limits (12000
+            rad/s³ on itri_rrc with the prediction set; docs/prediction_set.md).
     """
 
     dt: float
@@ -104,6 +111,7 @@ class PlannerConfig:
     lookahead_samples: int = 4
     deadline_s: float | None = None
     hard_steps: int = 16
+    jerk_limit: float | None = 1500.0
 
 
 @dataclass(frozen=True)
@@ -194,18 +202,48 @@ def saturate_inputs(
     return out
 
 
-def brake_inputs(qd: np.ndarray, acc_limit: np.ndarray, dt: float, N: int) -> np.ndarray:
+def brake_inputs(
+    qd: np.ndarray,
+    acc_limit: np.ndarray,
+    dt: float,
+    N: int,
+    u_prev: np.ndarray | None = None,
+    jerk: float | None = None,
+) -> np.ndarray:
     """Largest deceleration the limits allow, ending exactly at rest, (N, n): the speed falls by
     acc_limit·Δt per step, |q̇_(k)| = max(|q̇_(0)| − k Δt a, 0), and the last step takes what is
-    left."""
-    steps = np.arange(N + 1, dtype=float)[:, None]
-    v = np.sign(qd) * np.maximum(np.abs(qd) - steps * (dt * acc_limit), 0.0)  # q̇_(0..N)
-    return np.clip(np.diff(v, axis=0) / dt, -acc_limit, acc_limit)
+    left.
+
+    With a jerk bound J and the input applied last, u_prev: the jerk-limited stop. Each step
+    moves the input at most J Δt towards −sign(q̇) min(a, √(2 J |q̇|)), the deceleration from
+    which ramping down at J ends at rest, and never past the input that stops the joint within
+    the step."""
+    if jerk is None or u_prev is None:
+        steps = np.arange(N + 1, dtype=float)[:, None]
+        v = np.sign(qd) * np.maximum(np.abs(qd) - steps * (dt * acc_limit), 0.0)  # q̇_(0..N)
+        return np.clip(np.diff(v, axis=0) / dt, -acc_limit, acc_limit)
+    out = np.zeros((N, len(qd)))
+    v, u = (
+        np.array(qd, dtype=float),
+        np.clip(np.asarray(u_prev, dtype=float), -acc_limit, acc_limit),
+    )
+    dj = jerk * dt
+    for k in range(N):  # each step depends on the last (N ≤ the horizon)
+        target = -np.sign(v) * np.minimum(acc_limit, np.sqrt(2.0 * jerk * np.abs(v)))
+        lo, hi = u - dj, u + dj
+        u = np.clip(target, lo, hi)
+        crosses = np.sign(v + dt * u) != np.sign(v)  # would pass through rest: stop there
+        u = np.where(crosses, np.clip(-v / dt, lo, hi), u)
+        u = np.clip(u, -acc_limit, acc_limit)
+        out[k] = u
+        v = v + dt * u
+    return out
 
 
 # rad, rad/s: the QP's state bounds lie this far inside the limits, so that OSQP's tolerance
 # (measured up to ~3e-5 rad on plans that ride a joint limit) never carries a plan outside them
 BOUND_INSET = 1e-3
+JERK_INSET = 1e-3  # relative: the QPs bound the jerk to (1 − JERK_INSET)·jerk_limit
 ROUNDING_MARGIN = 1e-9  # rad: how far inside a joint stop the saturated rollout stays
 DEADLINE_RESERVE_S = 1e-3  # of a replan's deadline: kept for verification and the fallbacks
 MIN_SOLVE_S = 2e-4  # the shortest OSQP time limit a pass gets
@@ -359,11 +397,18 @@ class DecisionMaker:
         qp = QPProblem(
             n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=cap_d + cap_m, weights=c.weights,
             q_only=cap_d, lookahead_rows=self.n_lookahead, hard_steps=self._hard_steps(),
+            jerk_bound=self._jerk_bound(),
         )  # fmt: skip
         qp.params["u_lo"].value = -r.acc_limit
         qp.params["u_hi"].value = r.acc_limit
         qp.compile()  # canonicalised here, not inside the first replan
         return qp
+
+    def _jerk_bound(self) -> float | None:
+        """The QPs' jerk bound: jerk_limit a hair inside (JERK_INSET), so that the solver's
+        tolerance never carries a plan past it."""
+        J = self.config.jerk_limit
+        return None if J is None else J * (1.0 - JERK_INSET)
 
     def _hard_steps(self) -> int:
         """Steps whose safety rows are hard and verified: min(N, hard_steps)."""
@@ -376,7 +421,7 @@ class DecisionMaker:
         soft = QPProblem(
             n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=cap_d + cap_m, weights=c.weights,
             soft_penalty=SOFT_PENALTY, q_only=cap_d, lookahead_rows=self.n_lookahead,
-            hard_steps=self._hard_steps(),
+            hard_steps=self._hard_steps(), jerk_bound=self._jerk_bound(),
         )  # fmt: skip
         soft.params["u_lo"].value = -r.acc_limit
         soft.params["u_hi"].value = r.acc_limit
@@ -780,7 +825,7 @@ class DecisionMaker:
         else:
             t0 = time.perf_counter()
             result_z, result_u, max_si, fallback = self._fallback(
-                z0, pred, evade=not late, time_limit=_time_left(deadline)
+                z0, pred, u_prev, evade=not late, time_limit=_time_left(deadline)
             )
             solve_s += time.perf_counter() - t0
             status = f"{status}->{fallback}"
@@ -838,6 +883,7 @@ class DecisionMaker:
         self,
         z0: np.ndarray,
         pred: AgentPrediction,
+        u_prev: np.ndarray,
         *,
         evade: bool = True,
         time_limit: float | None = None,
@@ -845,18 +891,20 @@ class DecisionMaker:
         """No verified plan: keep the previous plan if it is still safe; otherwise take the
         safer (by the predicted SI) of braking at the largest deceleration the limits allow
         and the evasive plan of the soft-constrained QP (least violation of the same rows;
-        not tried when ``evade`` is False: the replan's time is up)."""
-        cfg, n = self.config, self.robot.n
-        S_a = cfg.safety.S_a
+        not tried when ``evade`` is False: the replan's time is up). Both keep the jerk within
+        ``jerk_limit`` from u_prev, the input applied last."""
+        cfg, n, acc = self.config, self.robot.n, self.robot.acc_limit
+        S_a, J = cfg.safety.S_a, self._jerk_bound()
         if self.prev is not None:
-            z_prev, u_prev = self.prev
-            u = u_prev[cfg.Tc :]
-            tail = brake_inputs(z_prev[-1, n:], self.robot.acc_limit, cfg.dt, cfg.N - len(u))
+            z_prev, u_planned = self.prev
+            u = u_planned[cfg.Tc :]
+            last = u[-1] if len(u) else u_prev
+            tail = brake_inputs(z_prev[-1, n:], acc, cfg.dt, cfg.N - len(u), last, J)
             z, u, worst, _ = self._candidate(z0, np.concatenate([u, tail]), pred)
             if worst <= S_a + cfg.violation_tol:
                 return z, u, worst, "kept_previous"
         z_b, u_b, worst_b, _ = self._candidate(
-            z0, brake_inputs(z0[n:], self.robot.acc_limit, cfg.dt, cfg.N), pred
+            z0, brake_inputs(z0[n:], acc, cfg.dt, cfg.N, u_prev, J), pred
         )
         soft = self._evade(z0, pred, time_limit) if evade else None
         if soft is not None and soft[2] < worst_b:

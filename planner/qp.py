@@ -232,6 +232,10 @@ class QPProblem:
             on itri_hrc at N = 48 its extra variables and rows made the Clarabel backups
             slower (89 against 47 ms CPU per replan) and at N = 24 OSQP needed fewer iterations
             (206 against 267) for the same CPU time (docs/scaling.md).
+        jerk_bound: |u_(k) − u_(k−1)| ≤ jerk_bound·Δt for every joint and step, u_(−1) the
+            input applied last (rad/s³); None: no bound (the dissertation's problem, which only
+            penalises jerk). The evasive soft QP takes it: its L1 violation penalty outweighs the
+            jerk cost, and unbounded its solutions switch between the acceleration limits.
     """
 
     def __init__(
@@ -248,6 +252,7 @@ class QPProblem:
         lookahead_rows: int = 0,
         hard_steps: int | None = None,
         banded: bool = False,
+        jerk_bound: float | None = None,
     ) -> None:
         if not 0 <= q_only <= capacity:
             raise ValueError(f"q_only = {q_only} must lie in [0, capacity = {capacity}]")
@@ -359,6 +364,14 @@ class QPProblem:
         ]
         for first, rest, _ in band:
             constraints += [first, rest]
+        jerk_rows: list[cp.Constraint] = []
+        if jerk_bound is not None:  # |w_(k) − w_(k−1)| ≤ Δt²·J, w_(−1) = Δt u_(−1)
+            step = dt * dt * float(jerk_bound)
+            first = cp.reshape(dt * p["u_prev"], (1, n), order="C")
+            w_before = cp.vstack([first, w[:-1]]) if N > 1 else first
+            dw = w - w_before  # (N, n): Δt² times the jerk of each step
+            jerk_rows = [dw <= step, dw >= -step]
+            constraints += jerk_rows
         if self.tail_cost is not None:
             constraints.append(self.tail_cost >= 0)
         if lookahead_rows:
@@ -392,10 +405,12 @@ class QPProblem:
             **{c.id: (N, c.shape[1], "F") for c in constraints[2:6]},  # state / input bounds
             **{c.id: (N, 1, "C") for c in constraints[6:8]},  # 0 ≤ ρ ≤ 1
         }
+        for con in jerk_rows:  # row k bounds u_(k) − u_(k−1)
+            self._time_layout[con.id] = (N, n, "F")
         for _, rest, running in band:  # running sums: S_(k) on rows k = 1 … N−2
             self._time_layout[rest.id] = (N - 2, rest.shape[1], "F")
             self._time_layout[running.id] = (N - 1, running.shape[1], "F")
-        for con in constraints[8 + 2 * len(band) :]:  # soft tail, look-ahead, safety (σ)
+        for con in constraints[8 + 2 * len(band) + len(jerk_rows) :]:  # tail, look-ahead, σ
             if con.size == N * capacity:
                 self._time_layout[con.id] = (N, capacity, "C")
             elif self.tail_cost is not None and con.size == N - self.hard_steps:

@@ -12,7 +12,7 @@ File layout (every number finite; see the four shipped files for complete exampl
     [params]   k_dsi, k_msi, S_a, k_p_factor, k_po, k_pns, k_u, epsilon, candidate (1 | 2)
                (k_p = k_p_factor · N / k_po; further numeric keys are passed through);
                optional lookahead_steps (integer ≥ 0, default 0: the soft look-ahead rows of
-               planner.decision)
+               planner.decision) and jerk_limit (rad/s³, default 1500)
     [start], [goal]   position (m), q (n), optional normal and sliding (3-D robots, unit axes)
     [noise]    optional: sigma (m, default 0) and further numeric keys
     [agents]   kind = "human": model = "ellipsoids" ([[agents.ellipsoids]] name, radii, angle or
@@ -73,6 +73,7 @@ PARAM_RANGES: dict[str, tuple[float, float]] = {
     "k_u": (1e-6, 1e2),
     "k_v": (0.0, 1e3),
     "epsilon": (1e-3, 10.0),
+    "jerk_limit": (1.0, 1e6),  # rad/s³ (optional; planner.decision.PlannerConfig.jerk_limit)
 }
 #: Ranges of the top-level numbers (dt in s) and counts that keep a load and a run bounded.
 DT_RANGE = (1e-4, 1.0)

@@ -160,6 +160,7 @@ def planner_config(scenario: Scenario, options: RunOptions) -> PlannerConfig:
         lookahead_steps=int(
             p["lookahead_steps"] if options.lookahead is None else options.lookahead
         ),
+        jerk_limit=p.get("jerk_limit", PlannerConfig.jerk_limit),
     )
 
 

@@ -184,6 +184,28 @@ def test_brake_inputs_are_the_stepwise_largest_deceleration() -> None:
         assert np.all(np.abs(final[~stoppable]) > 0)
 
 
+def test_the_jerk_limited_brake_keeps_its_jerk_and_comes_to_rest() -> None:
+    """brake_inputs with a jerk bound J from the last input: every step changes the input by at
+    most J Δt (the first one from u_prev), never past the acceleration limits, and the joints
+    come to rest (within the speed one step of J leaves) where the horizon allows; a joint that
+    was accelerating away is turned round at J."""
+    rng = np.random.default_rng(4)
+    dt, N, J = 0.01, 60, 1500.0
+    for _ in range(50):
+        n = int(rng.integers(1, 8))
+        acc = rng.uniform(5.0, 60.0, n)
+        qd = rng.normal(0.0, 1.0, n)
+        u_prev = rng.uniform(-1.0, 1.0, n) * acc
+        u = brake_inputs(qd, acc, dt, N, u_prev, J)
+        steps = np.diff(np.vstack([u_prev, u]), axis=0)
+        assert np.all(np.abs(steps) <= J * dt * (1 + 1e-12))
+        assert np.all(np.abs(u) <= acc + 1e-12)
+        v = qd + dt * np.cumsum(u, axis=0)
+        assert np.all(np.abs(v[-1]) <= J * dt * dt + 1e-9)  # at rest by the end of 0.6 s
+        # no faster than the speed it had plus what the last input could still add
+        assert np.all(np.abs(v).max(axis=0) <= np.abs(qd) + u_prev**2 / (2 * J) + 1e-9)
+
+
 def test_saturate_inputs_keeps_limits_and_changes_only_what_it_must() -> None:
     rng = np.random.default_rng(3)
     n, N, dt = 3, 12, 0.01

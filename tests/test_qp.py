@@ -59,6 +59,33 @@ def test_solution_satisfies_dynamics_bounds_and_rows() -> None:
     assert np.all(lhs <= qp.params["h"].value.reshape(N, CAP) + 1e-5)
 
 
+@pytest.mark.parametrize("soft", [False, True])
+def test_a_jerk_bound_holds_from_the_last_input_on(soft: bool) -> None:
+    """jerk_bound J: every |u_(k) − u_(k−1)| ≤ J (u_(−1) = u_prev) in the solution, where the
+    unbounded problem of the same data breaks it; the same holds after a shifted warm start."""
+    J = 200.0
+    kwargs = dict(n=n, m=m, N=N, dt=0.01, capacity=CAP, soft_penalty=1e4 if soft else None)
+    weights = QPWeights(k_p=1e4, k_pns=0.0, k_u=1e-6)  # the jerk barely costs anything
+    free = QPProblem(**kwargs, weights=weights)  # type: ignore[arg-type]
+    bounded = QPProblem(**kwargs, weights=weights, jerk_bound=J)  # type: ignore[arg-type]
+    for qp in (free, bounded):
+        _randomize(qp, np.random.default_rng(5))
+        qp.params["u_prev"].value = np.zeros(n)
+        qp.params["a_pe"].value = np.array([1.0, -1.0, 0.5])  # far from the goal: full speed
+
+    def jerk(qp: QPProblem) -> float:
+        u = np.vstack([qp.params["u_prev"].value, qp.u.value])
+        return float(np.abs(np.diff(u, axis=0)).max() / 0.01)
+
+    assert free.solve() in ("optimal", "optimal_inaccurate")
+    assert jerk(free) > 2 * J
+    for _ in range(2):
+        assert bounded.solve() in ("optimal", "optimal_inaccurate")
+        assert jerk(bounded) <= J * (1 + 1e-3)
+        bounded.shift_warm_start(1)
+        bounded.params["u_prev"].value = bounded.u.value[0].copy()
+
+
 @pytest.mark.parametrize("orientation", [True, False])
 def test_fast_path_matches_plain_cvxpy(orientation: bool) -> None:
     rng = np.random.default_rng(2)
