@@ -626,9 +626,12 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         elif path.is_dir():
             raise SpecError(f"{path}: is a folder, not a scenario file (.toml)")
         elif not path.is_file():
+            known = list_scenarios()
             raise SpecError(
-                f"unknown scenario {str(name_or_path)!r}; known scenarios: "
-                f"{', '.join(list_scenarios())}"
+                f"unknown scenario {str(name_or_path)!r}; known scenarios: {', '.join(known)}"
+                if known
+                else f"unknown scenario {str(name_or_path)!r}; {SCENARIOS_DIR} holds no "
+                "scenario (.toml): check ELLIPSAFE_ROOT"
             )
     elif path.is_dir():
         raise SpecError(f"{path}: is a folder, not a scenario file (.toml)")

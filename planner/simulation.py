@@ -24,6 +24,8 @@ from planner.safety import SafetyParams, evaluate
 from planner.scenario import Scenario
 
 PREDICTIONS = ("set", "point")
+#: The agent prediction of a run that names none (RunOptions, the CLI, the browser).
+DEFAULT_PREDICTION = "point"
 #: SI above S_a by more than this counts as a violation in the summary (silent or agent-caused)
 VIOLATION_TOL = 1e-3
 GOAL_TOL = 0.01  # m: end-effector within 1 cm of the goal ...
@@ -90,9 +92,8 @@ class RunOptions:
     lookahead: int | None = None
     # Agent prediction the plans are verified against: "set" (planner.prediction_set: every
     # motion within the scenario's declared agent bounds) or "point" (one predicted motion,
-    # the dissertation's section 4.2; the default until the set meets its acceptance targets:
-    # docs/prediction_set.md).
-    prediction: str = "point"
+    # the dissertation's section 4.2). DEFAULT_PREDICTION: docs/prediction_set.md.
+    prediction: str = DEFAULT_PREDICTION
 
 
 @dataclass

@@ -158,6 +158,16 @@ def test_unknown_scenario_names_the_known_ones():
         load_scenario(Path("/nonexistent/x.toml"))
 
 
+def test_an_empty_scenario_folder_is_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """ELLIPSAFE_ROOT pointing at a folder without scenarios: the message says so (it listed
+    "known scenarios: " and nothing)."""
+    import planner.scenario as scenario_module
+
+    monkeypatch.setattr(scenario_module, "SCENARIOS_DIR", tmp_path)
+    with pytest.raises(SpecError, match=r"holds no scenario.*ELLIPSAFE_ROOT"):
+        load_scenario("two_link_hrc")
+
+
 # --------------------------------------------------------------------------------------------
 # Bad files: one SpecError naming the file and the key
 # --------------------------------------------------------------------------------------------
