@@ -535,6 +535,7 @@ class DecisionMaker:
         g = rows_from_terms(terms, N)
         if self.config.rows == "thesis":
             c = g  # (4.21)/(4.22) linearise the true rows themselves
+            assert terms.grad_a is not None and terms.grad_b is not None  # gradients=True
             grad = np.concatenate(
                 [terms.grad_a.reshape(N, -1, 2 * n), terms.grad_b.reshape(N, -1, 2 * n)], axis=1
             )

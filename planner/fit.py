@@ -96,9 +96,10 @@ def mvee(points: np.ndarray, tol: float = KHACHIYAN_TOL) -> Ellipsoid:
     lifted = np.hstack([x, np.ones((k, 1))])  # (k, d+1)
     n1 = d + 1
     u = np.full(k, 1.0 / k)
-    minv = g = None
+    minv = np.linalg.inv(lifted.T @ (u[:, None] * lifted))
+    g = np.einsum("ka,ab,kb->k", lifted, minv, lifted)  # Σ u g = d + 1
     for it in range(KHACHIYAN_MAX_ITER):
-        if it % 256 == 0:  # from scratch now and then; rank-one updates in between
+        if it % 256 == 0 and it > 0:  # from scratch now and then; rank-one updates between
             minv = np.linalg.inv(lifted.T @ (u[:, None] * lifted))
             g = np.einsum("ka,ab,kb->k", lifted, minv, lifted)  # Σ u g = d + 1
         j_max = int(np.argmax(g))
@@ -178,7 +179,7 @@ def _load_mesh_vertices(filename: str, urdf_path: Path) -> np.ndarray:
         mesh = trimesh.load(str(path), force="mesh")
     except Exception as exc:  # trimesh raises many kinds on bad files
         raise SpecError(f"{urdf_path}: cannot read collision mesh {path} ({exc})") from exc
-    return np.asarray(mesh.vertices, dtype=float)
+    return np.asarray(mesh.vertices, dtype=float)  # type: ignore[attr-defined]
 
 
 def collision_points(urdf_path: Path, link: yourdfpy.Link, use_visual: bool) -> np.ndarray:

@@ -48,7 +48,7 @@ per-pair arithmetic is elementwise on contiguous batch arrays.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -131,8 +131,8 @@ def ellipsoid_distance(
     ii, jj = SYMMETRIC_ENTRIES[m]
     a_sym = [a[..., i, j] for i, j in zip(ii, jj, strict=True)]
     y_c = [y[..., i] for i in range(m)]
-    s, y_t, overlap = distance_in_link_frame(y_c, a_sym)
-    y_t = np.stack(y_t, axis=-1)
+    s, y_parts, overlap = distance_in_link_frame(y_c, a_sym)
+    y_t = np.stack(y_parts, axis=-1)
     d2 = np.sum(y_t * y_t, axis=-1)
     x_t = center + (w_inv @ y_t[..., None])[..., 0]
     return EllipsoidDistance(d2=d2, x_t=x_t, overlap=overlap, s=s)
@@ -208,7 +208,7 @@ class _Poly:
     n: tuple[np.ndarray, ...]
     d: tuple[np.ndarray, ...]
     mu_min: np.ndarray
-    finish: object
+    finish: Callable[[np.ndarray], list[np.ndarray]]
 
 
 def _newton(

@@ -17,6 +17,7 @@ Covariances (:func:`kalman_for`)
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Protocol, cast
 
 import numpy as np
 from scipy.stats import chi2
@@ -24,6 +25,7 @@ from scipy.stats import chi2
 from planner.agents import AgentPrediction, PredictionSet
 from planner.prediction_set import MotionBounds, extrapolated_matrices, minkowski_ball
 from planner.scenario import Scenario
+from planner.world import as_master
 
 #: Floor of the acceleration scale a (per axis, m/s² or rad/s²) so that Q stays positive definite.
 ACCEL_FLOOR = 1e-3
@@ -109,6 +111,12 @@ class KinematicKalmanFilter:
         return pos, vel
 
 
+class _Posed(Protocol):
+    """A person's agent model: centres, axes and centre velocities at times t."""
+
+    def pose(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
 def _rms_and_peak(values: np.ndarray, dt: float) -> tuple[float, float]:
     """Largest per-coordinate RMS of the derivative and largest |value| of samples (T, C)."""
     if len(values) < 3:
@@ -128,9 +136,9 @@ def motion_scales(scenario: Scenario) -> tuple[float, float]:
     duration = float(getattr(agents, "duration", 0.0))
     t = np.arange(0.0, max(duration, 2 * dt) + dt / 2, dt)
     if agents.kind == "robot":
-        vel = agents.joint_state_at(t)[1]  # (T, n)
+        vel = as_master(agents).joint_state_at(t)[1]  # (T, n)
     else:
-        vel = agents.pose(t)[2].reshape(len(t), -1)  # (T, N_o·m)
+        vel = cast(_Posed, agents).pose(t)[2].reshape(len(t), -1)  # (T, N_o·m)
     return _rms_and_peak(vel, dt)
 
 

@@ -19,7 +19,7 @@ moved by joint k has dp/dq_k = z_k × (p − o_k); joints that do not move the l
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -68,9 +68,16 @@ class Chain:
     _k: np.ndarray
     _k2: np.ndarray
     held: tuple[tuple[str, float], ...] = ()
+    # Caches derived from the fields (set in __post_init__, not part of the constructor).
+    _lin_b: np.ndarray = field(init=False, repr=False, compare=False)
+    _lin_s: np.ndarray = field(init=False, repr=False, compare=False)
+    _lin_c: np.ndarray = field(init=False, repr=False, compare=False)
+    _serial: bool = field(init=False, repr=False, compare=False)
+    _axis_z: bool = field(init=False, repr=False, compare=False)
+    _upper_tri: np.ndarray = field(init=False, repr=False, compare=False)
+    _strict_lower: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        # Caches derived from the fields (not part of the constructor).
         k4 = np.zeros((self.n, 4, 4))
         k4[:, :3, :3] = self._k
         k24 = np.zeros((self.n, 4, 4))
@@ -179,13 +186,13 @@ class Chain:
                 moves[li, j] = True
                 j = joint_parent[j]
         gens = [_rotation_generators(a) for a in joint_axis]
-        lim = np.array(limits, dtype=float).reshape(n, 3)
+        lim_table = np.array(limits, dtype=float).reshape(n, 3)
         return cls(
             joint_names=tuple(joint_names),
             link_names=tuple(link_names),
-            lower=lim[:, 0],
-            upper=lim[:, 1],
-            velocity=lim[:, 2],
+            lower=lim_table[:, 0],
+            upper=lim_table[:, 1],
+            velocity=lim_table[:, 2],
             joint_parent=np.array(joint_parent, dtype=int),
             joint_offset=np.array(joint_offset).reshape(n, 4, 4),
             joint_axis=np.array(joint_axis).reshape(n, 3),

@@ -103,6 +103,7 @@ class NLPDecisionMaker(DecisionMaker):
             gradients=True, p_margin=momentum_margin(self.robot, pred, N, state),
         )  # fmt: skip
         g = rows_from_terms(t, N)  # (N, R), g_b with the margin (6.44) in the chance modes
+        assert t.grad_a is not None and t.grad_b is not None  # gradients=True
         dg = np.concatenate(
             [t.grad_a.reshape(N, -1, 2 * n), t.grad_b.reshape(N, -1, 2 * n)], axis=1
         )  # (N, R, 2n)
@@ -121,7 +122,7 @@ class NLPDecisionMaker(DecisionMaker):
         zb = self.Phi @ z0
         lo = np.tile(self.z_lo, N)
         hi = np.tile(self.z_hi, N)
-        cache: dict[str, tuple] = {}
+        cache: dict[bytes, tuple] = {}
 
         def safety(U: np.ndarray) -> tuple:
             key = U.tobytes()

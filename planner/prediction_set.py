@@ -123,7 +123,7 @@ def extrapolated_matrices(
 
 
 def task_space_set(
-    history: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    history: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]],
     bounds: MotionBounds,
     dt: float,
     Tc: int,

@@ -21,12 +21,15 @@ import signal
 import time
 import warnings
 from dataclasses import dataclass
+from typing import Literal
 
 import clarabel
 import cvxpy as cp
 import numpy as np
 import osqp
 import scipy.sparse as sp
+
+Order = Literal["C", "F"]  # how a block of steps × entries is flattened
 
 PAD_RHS = 1.0  # padding rows read 0·z ≤ 1: always satisfied, never active
 RELAX_PENALTY = 1e3  # price of giving up a whole step's back-off
@@ -193,7 +196,7 @@ def _running_sum(
     return S[N - 2]
 
 
-def _shift_block(steps: int, inner: int, order: str, shift: int) -> np.ndarray:
+def _shift_block(steps: int, inner: int, order: Order, shift: int) -> np.ndarray:
     """For a block of ``steps`` × ``inner`` entries flattened in ``order`` ("C": step-major,
     "F": column-major), the old position of each new entry when step k takes the old step
     min(k + shift, steps − 1)."""
@@ -333,7 +336,7 @@ class QPProblem:
                 blocks.append(self.Gq[k] @ z[k, :n])
             if rest:
                 blocks.append(self.Gz[k] @ z[k])
-        g_z = cp.hstack(blocks)
+        g_z: cp.Expression = cp.hstack(blocks)
         # Relaxable back-off: row r of step k may give up ρ_k ∈ [0, 1] of its back-off
         # b_kr (a parameter, 0 on rows without one) at the price RELAX_PENALTY·ρ_k: the rows
         # themselves stay hard, only the safety margin inside them is soft.
@@ -362,13 +365,13 @@ class QPProblem:
             self.relax_cost >= 0,
             self.relax_cost <= RELAX_SCALE,
         ]
-        for first, rest, _ in band:
-            constraints += [first, rest]
+        for band_first, band_rest, _ in band:
+            constraints += [band_first, band_rest]
         jerk_rows: list[cp.Constraint] = []
         if jerk_bound is not None:  # |w_(k) − w_(k−1)| ≤ Δt²·J, w_(−1) = Δt u_(−1)
             step = dt * dt * float(jerk_bound)
-            first = cp.reshape(dt * p["u_prev"], (1, n), order="C")
-            w_before = cp.vstack([first, w[:-1]]) if N > 1 else first
+            w_last = cp.reshape(dt * p["u_prev"], (1, n), order="C")
+            w_before = cp.vstack([w_last, w[:-1]]) if N > 1 else w_last
             dw = w - w_before  # (N, n): Δt² times the jerk of each step
             jerk_rows = [dw <= step, dw >= -step]
             constraints += jerk_rows
@@ -397,7 +400,7 @@ class QPProblem:
         assert self.problem.is_dpp()
         # How each variable and constraint is laid out in time (:meth:`shift_warm_start`): id ->
         # (steps, entries per step, flattening order); ids not listed do not move.
-        self._time_layout: dict[int, tuple[int, int, str]] = {
+        self._time_layout: dict[int, tuple[int, int, Order]] = {
             self.z.id: (N, 2 * n, "F"),  # CVXPY flattens matrices column-major
             self.w_flat.id: (N, n, "C"),
             self.relax_cost.id: (N, 1, "C"),
@@ -407,8 +410,8 @@ class QPProblem:
         }
         for con in jerk_rows:  # row k bounds u_(k) − u_(k−1)
             self._time_layout[con.id] = (N, n, "F")
-        for _, rest, running in band:  # running sums: S_(k) on rows k = 1 … N−2
-            self._time_layout[rest.id] = (N - 2, rest.shape[1], "F")
+        for _, band_rest, running in band:  # running sums: S_(k) on rows k = 1 … N−2
+            self._time_layout[band_rest.id] = (N - 2, band_rest.shape[1], "F")
             self._time_layout[running.id] = (N - 1, running.shape[1], "F")
         for con in constraints[8 + 2 * len(band) + len(jerk_rows) :]:  # tail, look-ahead, σ
             if con.size == N * capacity:

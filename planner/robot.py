@@ -7,8 +7,9 @@ m = ``task_dim`` (2 for the planar robot, whose joint axes are parallel to world
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 from xml.etree import ElementTree
 
 import numpy as np
@@ -95,6 +96,14 @@ class Robot:
     ell_radii: np.ndarray
     mass: np.ndarray
     ell_rpy: np.ndarray | None = None
+    # Caches derived from the fields (set in __post_init__, not part of the constructor).
+    _pose_frame: np.ndarray = field(init=False, repr=False, compare=False)
+    _pose_on_base: bool = field(init=False, repr=False, compare=False)
+    _pose_offset: np.ndarray = field(init=False, repr=False, compare=False)
+    _ee_h: np.ndarray = field(init=False, repr=False, compare=False)
+    _pt_moves: np.ndarray = field(init=False, repr=False, compare=False)
+    _ell_moves: np.ndarray = field(init=False, repr=False, compare=False)
+    _inv_l2: np.ndarray = field(init=False, repr=False, compare=False)
 
     @property
     def n(self) -> int:
@@ -348,7 +357,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
 
     def get(
         key: str, kind: type | tuple[type, ...], table: dict = data, prefix: str = ""
-    ) -> object:
+    ) -> Any:  # a value of type ``kind`` (checked here)
         if key not in table:
             raise SpecError(f"{path}: missing key {prefix}{key}")
         value = table[key]
@@ -375,7 +384,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
         except SpecError as exc:
             raise SpecError(f"{path}: {exc}") from None
     _check_chain(urdf_path, chain)
-    task_dim = int(get("task_dim", int))  # type: ignore[arg-type]
+    task_dim = int(get("task_dim", int))
     if task_dim not in (2, 3):
         raise SpecError(f"{path}: task_dim must be 2 or 3, got {task_dim}")
     try:
@@ -385,15 +394,15 @@ def load_robot(name_or_path: str | Path) -> Robot:
             raise
         raise SpecError(f"{path}: ee_link: {exc}") from None
     limits = get("limits", dict)
-    _check_spec_keys(path, limits, "limits.", SPEC_KEYS["limits."])  # type: ignore[arg-type]
-    acc = _number_list(path, "limits.acceleration", limits.get("acceleration"), chain.n)  # type: ignore[union-attr]
+    _check_spec_keys(path, limits, "limits.", SPEC_KEYS["limits."])
+    acc = _number_list(path, "limits.acceleration", limits.get("acceleration"), chain.n)
     if np.any(acc <= 0):
         raise SpecError(f"{path}: limits.acceleration must be positive")
     ells = get("ellipsoids", list)
     if not ells:
         raise SpecError(f"{path}: ellipsoids must list at least one ellipsoid coordinate")
     links, origins, radii, masses, rpys = [], [], [], [], []
-    for k, ell in enumerate(ells):  # type: ignore[arg-type]
+    for k, ell in enumerate(ells):
         pre = f"ellipsoids[{k}]."
         if not isinstance(ell, dict):
             raise SpecError(f"{path}: ellipsoids[{k}] must be a table")
@@ -416,9 +425,9 @@ def load_robot(name_or_path: str | Path) -> Robot:
             raise SpecError(f"{path}: {pre}rpy: a planar robot's ellipsoid turns about z only")
         rpys.append(rpy)
         mass = get("mass", (int, float), ell, pre)
-        if not (np.isfinite(mass) and 0 < mass <= SPEC_MAX_MAGNITUDE):  # type: ignore[operator]
+        if not (np.isfinite(mass) and 0 < mass <= SPEC_MAX_MAGNITUDE):
             raise SpecError(f"{path}: {pre}mass must be within (0, {SPEC_MAX_MAGNITUDE:g}]")
-        masses.append(float(mass))  # type: ignore[arg-type]
+        masses.append(float(mass))
     return Robot(
         name=name,
         urdf_path=urdf_path,

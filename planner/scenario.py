@@ -499,7 +499,7 @@ def _robot_agents(reader: _Reader, agents: dict, slave: Robot, dt: float) -> Mas
     q_start = reader.array(agents, "q_start", pre, shape=(master.n,))
     if np.any(q_start < master.q_lower) or np.any(q_start > master.q_upper):
         raise reader.fail(pre + "q_start", f"outside the joint limits of {master.name}")
-    kwargs = dict(
+    kwargs: dict[str, Any] = dict(
         base_position=reader.array(agents, "base_position", pre, shape=(m,)),
         base_yaw=reader.number(agents, "base_yaw", pre, 0.0),
         waypoints=waypoints,

@@ -22,6 +22,7 @@ from planner.prediction_set import JointSpaceSetEstimator, TaskSpaceSetEstimator
 from planner.qp import QPWeights
 from planner.safety import SafetyParams, evaluate
 from planner.scenario import Scenario
+from planner.world import as_master
 
 PREDICTIONS = ("set", "point")
 #: The agent prediction of a run that names none (RunOptions, the CLI, the browser).
@@ -230,7 +231,7 @@ class Simulation:
             snap = agents.snapshot(-Tc)
             est.predict(snap.centers, snap.matrices, self.config.N, agents.rotations(-Tc))
         elif isinstance(est, JointSpaceSetEstimator):
-            est.predict(agents.joint_position(-Tc), self.config.N)
+            est.predict(as_master(agents).joint_position(-Tc), self.config.N)
 
     def exact_estimator(self) -> Any:
         """The estimation block for exact sensing: the predictor ``options.estimator`` of the
@@ -241,14 +242,17 @@ class Simulation:
                 f"prediction must be one of {PREDICTIONS}, got {self.options.prediction!r}"
             )
         if agents.kind == "robot":
+            master = as_master(agents)
 
-            def through_fk(q_m: np.ndarray, qd_m: np.ndarray) -> tuple[np.ndarray, ...]:
-                centers, matrices = agents.ellipsoids_from_joints(q_m)
-                return centers, matrices, agents.ellipsoid_velocities(q_m, qd_m)
+            def through_fk(
+                q_m: np.ndarray, qd_m: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                centers, matrices = master.ellipsoids_from_joints(q_m)
+                return centers, matrices, master.ellipsoid_velocities(q_m, qd_m)
 
             if self.options.prediction == "set":
                 return JointSpaceSetEstimator(
-                    sc.dt, sc.Tc, sc.agent_bounds, agents.robot, through_fk, agents.base_rot
+                    sc.dt, sc.Tc, sc.agent_bounds, master.robot, through_fk, master.base_rot
                 )
             return JointSpaceEstimator(sc.dt, sc.Tc, through_fk, mode=self.options.estimator)
         if self.options.prediction == "set":
@@ -290,7 +294,7 @@ class Simulation:
         """Sensor + estimation blocks (4.1)–(4.5)."""
         agents, N = self.scenario.agents, self.config.N
         if agents.kind == "robot":
-            q_m = agents.joint_position(self.step_index)
+            q_m = as_master(agents).joint_position(self.step_index)
             if self.sensor is not None:
                 q_m = self.sensor(self.step_index, q_m)
             self.measured = None

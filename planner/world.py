@@ -27,7 +27,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Protocol, cast, runtime_checkable
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -80,6 +80,29 @@ class AgentModel(Protocol):
         ...
 
 
+class MasterAgentModel(AgentModel, Protocol):
+    """An agent model of ``kind == "robot"``: a master robot's ellipsoids, driven by its joints
+    (:class:`MasterRobotAgents`, or a wrapper of it that delegates these)."""
+
+    robot: Robot
+    base_rot: np.ndarray
+
+    def joint_state_at(self, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def joint_position(self, step: int) -> np.ndarray: ...
+
+    def ellipsoids_from_joints(self, q_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def ellipsoid_velocities(self, q_m: np.ndarray, qd_m: np.ndarray) -> np.ndarray: ...
+
+
+def as_master(agents: AgentModel) -> MasterAgentModel:
+    """``agents`` as a master robot's model (``kind == "robot"``; ValueError otherwise)."""
+    if agents.kind != "robot":
+        raise ValueError(f"not a master robot's agents (kind {agents.kind!r})")
+    return cast(MasterAgentModel, agents)
+
+
 def ellipsoid_matrices(rotations: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """P = R diag(r⁻²) Rᵀ for rotations (..., No, m, m) and radii (No, m), cf. (3.1)–(3.3)."""
     return np.einsum("...ab,...b,...cb->...ac", rotations, 1.0 / radii**2, rotations)
@@ -91,7 +114,7 @@ def rotation_2d(angle: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def rotation_rpy(rpy: Sequence[float]) -> np.ndarray:
+def rotation_rpy(rpy: Sequence[float] | np.ndarray) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll) (URDF convention)."""
     r, p, y = (float(v) for v in rpy)
     cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
