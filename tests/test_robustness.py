@@ -65,12 +65,17 @@ class RandomAgents:
         return np.array([s.radii for s in self.specs])
 
     def rotations(self, step: int) -> np.ndarray:
+        if not self.specs:  # before the first example (the set's priming at construction)
+            return np.broadcast_to(np.eye(self.dim), (N_AGENTS, self.dim, self.dim)).copy()
         if self.dim == 2:
             return np.array([rotation_2d(float(s.angles[0])) for s in self.specs])
         return np.array([rotation_rpy(s.angles) for s in self.specs])
 
     def snapshot(self, step: int) -> AgentSnapshot:
-        assert self.sim is not None
+        if self.sim is None:  # measured before the simulation is attached (a set's priming)
+            centers = np.full((N_AGENTS, self.dim), FAR)
+            unit = np.broadcast_to(np.eye(self.dim), (N_AGENTS, self.dim, self.dim)).copy()
+            return AgentSnapshot(centers, unit, np.zeros((N_AGENTS, self.dim)))
         robot, m = self.sim.robot, self.dim
         n = robot.n
         state = robot.link_state(self.sim.z[:n], self.sim.z[n:])
@@ -166,12 +171,16 @@ def start_state(sim: Simulation, start: Start) -> np.ndarray:
 
 
 def run_and_check(
-    name: str, specs: list[AgentSpec], formulation: str, start: Start | None = None
+    name: str,
+    specs: list[AgentSpec],
+    formulation: str,
+    start: Start | None = None,
+    prediction: str = "point",
 ) -> None:
     s = setup(name)
     s.agents.specs = specs
     sim = s.sim
-    sim.set_options(RunOptions(formulation=formulation, stop_at_goal=False))
+    sim.set_options(RunOptions(formulation=formulation, stop_at_goal=False, prediction=prediction))
     sim.reset()
     sim.z = start_state(sim, start or Start())
     robot = sim.robot
@@ -214,6 +223,7 @@ def test_random_agents_never_break_the_loop(name: str) -> None:
     @given(
         specs=st.lists(agent_spec(m), min_size=N_AGENTS, max_size=N_AGENTS),
         formulation=st.sampled_from(["qps", "qp"]),
+        prediction=st.sampled_from(["point", "set"]),
         start=st.one_of(
             st.just(Start()),
             st.builds(
@@ -223,8 +233,8 @@ def test_random_agents_never_break_the_loop(name: str) -> None:
             ),
         ),
     )
-    def check(specs: list[AgentSpec], formulation: str, start: Start) -> None:
-        run_and_check(name, specs, formulation, start)
+    def check(specs: list[AgentSpec], formulation: str, prediction: str, start: Start) -> None:
+        run_and_check(name, specs, formulation, start, prediction)
         fallbacks.extend(r["fallback"] for r in setup(name).sim.log.replans)
 
     fallbacks: list[str | None] = []
@@ -234,8 +244,9 @@ def test_random_agents_never_break_the_loop(name: str) -> None:
     print(f"\n{name}: {len(fallbacks)} replans, fallbacks {Counter(fallbacks)}")
 
 
+@pytest.mark.parametrize("prediction", ["point", "set"])
 @pytest.mark.parametrize("name", ["two_link_hrc", "itri_hrc"])
-def test_every_agent_on_the_robot(name: str) -> None:
+def test_every_agent_on_the_robot(name: str, prediction: str) -> None:
     """The worst case, explicitly: every agent centred on a link origin, then on the gripper."""
     m = load_scenario(name).robot.task_dim
     zero = np.zeros(m)
@@ -244,6 +255,6 @@ def test_every_agent_on_the_robot(name: str) -> None:
             AgentSpec(placement, i, zero, np.full(m, 0.05), np.zeros(3), zero, 0)
             for i in range(N_AGENTS)
         ]
-        run_and_check(name, specs, "qps")
+        run_and_check(name, specs, "qps", prediction=prediction)
         # no plan keeps SI ≤ S_a: every replan falls back (brake, or the evasive soft QP)
         assert all(r["fallback"] in ("brake", "evade") for r in setup(name).sim.log.replans)
