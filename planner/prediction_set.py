@@ -35,6 +35,7 @@ from planner.agents import AgentPrediction, PredictionSet, velocity_estimate
 #: is lower, so one bound serves every ellipsoid. Acceleration: see docs/prediction_set.md.
 PERSON_MAX_SPEED = 2.0  # m/s
 PERSON_MAX_ACCELERATION = 2.5  # m/s²
+SPD_FLOOR = 1e-15  # relative floor of the eigenvalues in spd_inverse (double precision)
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,15 @@ def velocity_error_bound(a_max: np.ndarray, h: float) -> np.ndarray:
     return 0.5 * np.asarray(a_max, dtype=float) * h
 
 
+def spd_inverse(M: np.ndarray) -> np.ndarray:
+    """Inverse of symmetric positive definite matrices (..., m, m) through their eigenvalues,
+    floored at SPD_FLOOR times the largest: an ellipsoid of radii 1e-6 and 1e3 (condition
+    1e18) has no usable ``np.linalg.inv``, whose result there had a negative trace."""
+    w, v = np.linalg.eigh(0.5 * (M + np.swapaxes(M, -1, -2)))
+    w = np.maximum(w, SPD_FLOOR * np.max(np.abs(w), axis=-1, keepdims=True))
+    return np.einsum("...ab,...b,...cb->...ac", v, 1.0 / w, v)
+
+
 def minkowski_ball(P: np.ndarray, radius: np.ndarray) -> np.ndarray:
     """Matrix of the minimum-trace ellipsoid containing E(P) ⊕ ball(r), (..., m, m).
 
@@ -76,32 +86,30 @@ def minkowski_ball(P: np.ndarray, radius: np.ndarray) -> np.ndarray:
     P = np.asarray(P, dtype=float)
     r = np.asarray(radius, dtype=float)[..., None, None]
     m = P.shape[-1]
-    S = np.linalg.inv(P)
+    S = spd_inverse(P)
     grow = r > 0
     beta = np.sqrt(
         np.trace(S, axis1=-2, axis2=-1)[..., None, None] / (m * np.where(grow, r, 1) ** 2)
     )
     beta = np.where(grow, beta, 1.0)
     shape = np.where(grow, (1 + 1 / beta) * S + (1 + beta) * r**2 * np.eye(m), S)
-    out = np.linalg.inv(shape)
-    return 0.5 * (out + np.swapaxes(out, -1, -2))
+    return spd_inverse(shape)
 
 
 def minkowski_ellipsoid(P: np.ndarray, C: np.ndarray) -> np.ndarray:
     """Matrix of the minimum-trace ellipsoid containing E(P) ⊕ {e | eᵀC⁻¹e ≤ 1}, C ⪰ 0 a shape
     matrix (..., m, m): (1 + 1/β) P⁻¹ + (1 + β) C with β = √(tr P⁻¹ / tr C)."""
-    S = np.linalg.inv(np.asarray(P, dtype=float))
+    S = spd_inverse(np.asarray(P, dtype=float))
     C = np.asarray(C, dtype=float)
     tr_c = np.trace(C, axis1=-2, axis2=-1)[..., None, None]
     some = tr_c > 0
     beta = np.sqrt(np.trace(S, axis1=-2, axis2=-1)[..., None, None] / np.where(some, tr_c, 1))
     shape = np.where(some, (1 + 1 / beta) * S + (1 + beta) * C, S)
-    out = np.linalg.inv(shape)
-    return 0.5 * (out + np.swapaxes(out, -1, -2))
+    return spd_inverse(shape)
 
 
 def _shape_trace(P: np.ndarray) -> np.ndarray:
-    return np.trace(np.linalg.inv(P), axis1=-2, axis2=-1)
+    return np.trace(spd_inverse(P), axis1=-2, axis2=-1)
 
 
 def extrapolated_matrices(
@@ -119,7 +127,7 @@ def extrapolated_matrices(
         return np.broadcast_to(P0, (len(t), n_o, m, m)).copy()
     spin = (np.eye(m) - R1 @ np.swapaxes(R0, -1, -2)) / h  # (N_o, m, m)
     A = np.eye(m) + t[:, :, None, None] * spin[None]  # (N, N_o, m, m)
-    return np.linalg.inv(A @ np.linalg.inv(P0)[None] @ np.swapaxes(A, -1, -2))
+    return spd_inverse(A @ spd_inverse(P0)[None] @ np.swapaxes(A, -1, -2))
 
 
 def task_space_set(

@@ -9,6 +9,7 @@ controller tracks the plan ideally (z_(k+1) = A_d z_(k) + B_d u_(k), (4.8)).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,6 +19,8 @@ import numpy as np
 from planner.agents import AgentPrediction, JointSpaceEstimator, TaskSpaceEstimator
 from planner.bounds_check import BoundsMonitor
 from planner.decision import DecisionMaker, Goal, PlannerConfig, ReplanResult, rollout
+from planner.exceptions import SpecError
+from planner.ik import solve_ik
 from planner.prediction_set import JointSpaceSetEstimator, TaskSpaceSetEstimator, inside_set
 from planner.qp import QPWeights
 from planner.safety import SafetyParams, evaluate
@@ -215,6 +218,8 @@ class Simulation:
         self.measured: np.ndarray | None = None
         self.estimator: Any = self._make_estimator()
         self.decision.reset()
+        if getattr(self.decision, "goal", None) is not None:  # a stall's own goal configuration
+            self.decision.goal = dataclasses.replace(self.decision.goal, q=self.scenario.q_goal)
         self.monitor = BoundsMonitor(self.scenario)
         self._prime_set_estimator()
 
@@ -437,13 +442,35 @@ class Simulation:
         if not mon.update(k, dist, qdist, si):
             return
         if mon.max_si >= BLOCKED_SI_FRACTION * self.config.safety.S_a:
-            return  # waiting for an agent: not stuck
+            # waiting for an agent: not stuck; the next window judges afresh (without the restart
+            # an agent that came near once kept every later stall "blocked")
+            mon.restart(k, dist, qdist)
+            return
         attract = getattr(self.decision, "attract_joint_goal", None)
+        if mon.joint_goal_step is None and attract is not None:
+            self._goal_configuration_nearby()
         if mon.joint_goal_step is None and attract is not None and attract(True):
             mon.joint_goal_step = k
         else:
             mon.stuck_step = k  # the latest stall
         mon.restart(k, dist, qdist)
+
+    def _goal_configuration_nearby(self) -> None:
+        """Attract to the goal pose's IK solution nearest the stalled configuration (a local
+        solve from it), when there is one within the limits, instead of the stored q_goal,
+        which may lie on another IK branch: attracted there, an arm 1–4 cm from the goal on its
+        own branch was dragged 0.4–0.65 m away (docs/real_arms.md, defect C)."""
+        sc, n = self.scenario, self.robot.n
+        planar = self.robot.task_dim == 2
+        try:
+            ik = solve_ik(
+                self.robot, sc.goal_pos, q_seed=self.z[:n], restarts=0,
+                normal=None if planar else sc.goal_normal,
+                sliding=None if planar else sc.goal_sliding,
+            )  # fmt: skip
+        except SpecError:
+            return  # no solution from here: the stored configuration stays
+        self.decision.goal = dataclasses.replace(self.decision.goal, q=ik.q)
 
     def at_goal(self, z: np.ndarray) -> bool:
         n = self.robot.n
