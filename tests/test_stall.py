@@ -74,6 +74,35 @@ def test_a_robot_waiting_for_an_agent_is_not_stuck() -> None:
     assert summary["max_si"] > 0.5
 
 
+def test_an_agent_that_waited_and_left_does_not_hide_a_later_stall() -> None:
+    """The unreachable goal of the first test with an agent that comes close to the stretched
+    arm for 1.5 s and leaves: that stall is a wait; once the agent has left, the next stall
+    switches the attraction on and the run ends ``stuck`` (the wait's SI kept every later stall
+    "blocked", reach benchmark defect B)."""
+    scn = load_scenario("two_link_hrc")
+    base = scn.agents
+    comes, leaves = 100, 250  # steps
+
+    class Leaving:
+        def __getattr__(self, key: str) -> Any:
+            return getattr(base, key)
+
+        def snapshot(self, step: int) -> Any:
+            s = base.snapshot(0)
+            centers = s.centers.copy()
+            centers[:] = [0.42, 0.0] if comes <= step < leaves else [100.0, 0.0]
+            return type(s)(centers=centers, matrices=s.matrices,
+                           velocities=np.zeros_like(s.velocities))  # fmt: skip
+
+    scn = dataclasses.replace(scn, goal_pos=np.array([0.6, 0.0]), q_goal=scn.q_start,
+                              agents=Leaving(), max_steps=1200)  # fmt: skip
+    sim = Simulation(scn, RunOptions(formulation="qps"))
+    summary = summarize(sim.run(), scn.dt, scn.params["S_a"])
+    assert max(s.si for s in sim.log.steps[comes:leaves]) > 0.5  # it did wait for the agent
+    assert summary["joint_goal_step"] is not None and summary["joint_goal_step"] > leaves
+    assert summary["status"] == "stuck"
+
+
 @pytest.mark.slow
 def test_itri_goal_on_another_ik_branch_is_reached() -> None:
     """The pair of the issue: start at E, goal (0.5, −0.1, 0.1) pointing down. The task-space
