@@ -129,3 +129,12 @@ def test_itri_goal_on_another_ik_branch_is_reached() -> None:
     assert stalled > 0.01
     assert np.ptp([np.linalg.norm(s.ee - goal) for s in log.steps[k - 50 : k]]) < 0.005
     assert np.linalg.norm(log.steps[-1].ee - goal) <= 0.01
+    # the attraction's configuration: the goal pose (forward kinematics), solved from the
+    # stalled arm, and no farther from it than the stored q_goal; a reset restores the stored one
+    attracted = sim.decision.goal.q
+    ee = scn.robot.end_effector(attracted)
+    assert np.linalg.norm(ee.pos - goal) <= 1e-5
+    q_stall = log.steps[k].q
+    assert np.linalg.norm(attracted - q_stall) <= np.linalg.norm(ik.q - q_stall) + 1e-9
+    sim.reset()
+    np.testing.assert_array_equal(sim.decision.goal.q, ik.q)
