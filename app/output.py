@@ -7,7 +7,6 @@ number becomes ``null`` instead of the invalid token ``NaN``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -83,16 +82,3 @@ def write_json(path: Path, obj: Any, **kwargs: Any) -> None:
         Path(path).write_text(dumps(obj, **kwargs), encoding="utf-8")
     except OSError as exc:
         raise EllipsafeError(f"{path}: cannot write ({exc.strerror or exc})") from None
-
-
-def add_prediction_argument(
-    p: argparse.ArgumentParser, default: str = "point", note: str = ""
-) -> None:
-    """``--prediction set|point`` (``RunOptions.prediction``)."""
-    p.add_argument(
-        "--prediction",
-        choices=("set", "point"),
-        default=default,
-        help="plan against every agent motion within the scenario's declared bounds (set) or "
-        f"against one predicted motion, the dissertation's (point) (default {default}){note}",
-    )

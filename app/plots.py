@@ -18,7 +18,8 @@ def _ellipse_patch(center: np.ndarray, P: np.ndarray, **kw: Any) -> Ellipse:
     w, v = np.linalg.eigh(P)
     radii = 1.0 / np.sqrt(w)
     angle = np.degrees(np.arctan2(v[1, 0], v[0, 0]))
-    return Ellipse(center, 2 * radii[0], 2 * radii[1], angle=angle, **kw)
+    xy = (float(center[0]), float(center[1]))
+    return Ellipse(xy, 2 * radii[0], 2 * radii[1], angle=angle, **kw)
 
 
 def plot_path(doc: dict[str, Any], path: Path) -> None:

@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from playwright.sync_api import sync_playwright
 
-    from app.server import DemoApp
+    from app.web.server import DemoApp
 
     app = DemoApp(args.scenario, host="127.0.0.1", port=0, paced=True, loop=True)
     rows: list[tuple[float, float, int, float, float, bool]] = []

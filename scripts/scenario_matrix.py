@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.cli import main as cli
+from app.cli.main import main as cli
 
 # the independent recomputation of the SI lives with the end-to-end tests (not installed)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))

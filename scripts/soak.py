@@ -274,7 +274,7 @@ class _Driver:
             panel.speed.value = float(rng.choice([1.0, 1.0, 1.5]))
             self.count("speed")
         elif k == 7:
-            from app.gui import NOISE_MODES
+            from app.web.labels import NOISE_MODES
 
             panel.noise.value = str(rng.choice(list(NOISE_MODES)))
             panel.sigma.value = float(rng.choice([0.002, 0.005, 0.01]))
@@ -324,7 +324,7 @@ def run_soak(
 ) -> SoakReport:
     """Run the server for about ``seconds`` (``round(seconds / segment_s)`` scenario segments of
     ``segment_s`` each, plus the switches) with the scripted visitor; see the module docstring."""
-    from app.server import DemoApp
+    from app.web.server import DemoApp
 
     report = SoakReport(seconds=seconds)
     rng = np.random.default_rng(seed)

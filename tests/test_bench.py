@@ -14,7 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app import bench
+from app.bench import config, runner, tables, thesis
+from app.bench import report as bench_report
+from app.cli import bench as bench_cli
 from planner.safety import evaluate
 from planner.scenario import load_scenario
 from planner.simulation import RunOptions, Simulation
@@ -22,8 +24,8 @@ from tests.reference import momentum_gradient
 
 
 @pytest.fixture(scope="module")
-def report() -> bench.BenchReport:
-    cfg = bench.BenchConfig(
+def report() -> runner.BenchReport:
+    cfg = config.BenchConfig(
         scenarios=("two_link_rrc",),
         max_steps=4,
         nlp_replans=1,
@@ -33,10 +35,10 @@ def report() -> bench.BenchReport:
         quick=True,
         repeats=2,
     )
-    return bench.run_bench(cfg)
+    return runner.run_bench(cfg)
 
 
-def test_cases_have_sizes_and_sane_times(report: bench.BenchReport) -> None:
+def test_cases_have_sizes_and_sane_times(report: runner.BenchReport) -> None:
     by = {c.formulation: c for c in report.cases if not c.realtime}
     assert set(by) == {"nlp", "qp", "qps"}
     qp, qps, nlp = by["qp"], by["qps"], by["nlp"]
@@ -61,22 +63,22 @@ def test_cases_have_sizes_and_sane_times(report: bench.BenchReport) -> None:
         assert c.errors == 0
     assert nlp.solver_ms is None and nlp.floor_ms is None
     for c in report.cases:
-        assert c.thesis == bench.DISSERTATION["two_link_rrc"][c.formulation]
+        assert c.thesis == thesis.DISSERTATION["two_link_rrc"][c.formulation]
         assert c.deadline_hits == 0 or c.realtime
 
 
-def test_realtime_rows_follow_each_qp_row(report: bench.BenchReport) -> None:
+def test_realtime_rows_follow_each_qp_row(report: runner.BenchReport) -> None:
     labels = [(c.formulation, c.realtime) for c in report.cases]
     assert labels == [("nlp", False), ("qp", False), ("qp", True), ("qps", False), ("qps", True)]
     for c in report.cases:
         if c.realtime:
             assert c.n_steps == 4 and c.n_replans == 4
             assert 0 <= c.deadline_hits <= c.n_replans
-    what = [t[0] for t in bench.targets(report)]
+    what = [t[0] for t in tables.targets(report)]
     assert "every QP/QPS p99 replan ≤ T_c·Δt with the real-time deadline" in what
 
 
-def test_micro_benchmarks(report: bench.BenchReport) -> None:
+def test_micro_benchmarks(report: runner.BenchReport) -> None:
     g, o = report.gradients, report.overhead
     assert g is not None and o is not None
     assert g["rows"] == 128 and g["rel_diff"] < 1e-5  # analytic = numerical
@@ -86,13 +88,13 @@ def test_micro_benchmarks(report: bench.BenchReport) -> None:
         assert math.isfinite(o[key]) and o[key] > 0
 
 
-def test_outputs(report: bench.BenchReport, tmp_path: Path) -> None:
-    md_path, csv_path = bench.write_report(report, tmp_path / "out")
+def test_outputs(report: runner.BenchReport, tmp_path: Path) -> None:
+    md_path, csv_path = bench_report.write_report(report, tmp_path / "out")
     md = md_path.read_text(encoding="utf-8")
-    header = "| " + " | ".join(bench.TABLE_COLUMNS) + " |"
+    header = "| " + " | ".join(tables.TABLE_COLUMNS) + " |"
     assert header in md
     lines = [line for line in md.splitlines() if line.startswith("| two_link_rrc |")]
-    rows = [r for r in lines if r.count("|") == len(bench.TABLE_COLUMNS) + 1]
+    rows = [r for r in lines if r.count("|") == len(tables.TABLE_COLUMNS) + 1]
     assert len(rows) == 5 and len(lines) == 7  # the main table, then the QP/QPS repetitions
     assert sum("| QP rt |" in r for r in rows) == 1 and sum("| QPS rt |" in r for r in rows) == 1
     qp_row = next(r for r in rows if "| QP |" in r)
@@ -104,7 +106,7 @@ def test_outputs(report: bench.BenchReport, tmp_path: Path) -> None:
     assert "Every run of a case had the same steps to goal and max SI" in md
     with csv_path.open(encoding="utf-8") as fh:
         data = list(csv.DictReader(fh))
-    assert tuple(data[0]) == bench.CSV_COLUMNS
+    assert tuple(data[0]) == tables.CSV_COLUMNS
     assert [d["formulation"] for d in data] == ["nlp", "qp", "qp", "qps", "qps"]
     assert [d["realtime"] for d in data] == ["False", "False", "True", "False", "True"]
     qp = next(d for d in data if d["formulation"] == "qp")
@@ -116,30 +118,30 @@ def test_outputs(report: bench.BenchReport, tmp_path: Path) -> None:
     )
 
 
-def test_the_median_run_is_shown_with_every_run_attached(report: bench.BenchReport) -> None:
+def test_the_median_run_is_shown_with_every_run_attached(report: runner.BenchReport) -> None:
     """Of the repetitions of a QP/QPS case the row is the median one by mean replan time (the
     lower middle of an even number); NLP rows run once, rt rows once outside the repetitions."""
     base = next(c for c in report.cases if c.formulation == "qp" and not c.realtime)
     runs = [replace(base, mean_ms=m, p99_ms=2 * m, runs_mean_ms=()) for m in (5.0, 3.0, 9.0, 4.0)]
-    chosen = bench.median_run(runs[:3])
+    chosen = runner.median_run(runs[:3])
     assert chosen.mean_ms == 5.0 and chosen.runs_mean_ms == (5.0, 3.0, 9.0)
     assert chosen.runs_p99_ms == (10.0, 6.0, 18.0) and chosen.runs_agree
-    assert bench.median_run(runs).mean_ms == 4.0  # lower middle of 3, 4, 5, 9
+    assert runner.median_run(runs).mean_ms == 4.0  # lower middle of 3, 4, 5, 9
     runs[1] = replace(runs[1], max_si=base.max_si + 0.5)
-    assert not bench.median_run(runs[:3]).runs_agree
+    assert not runner.median_run(runs[:3]).runs_agree
     for c in report.cases:
         expected = 0 if c.realtime else (1 if c.formulation == "nlp" else 2)
         assert len(c.runs_mean_ms) == expected and len(c.runs_p99_ms) == expected
-    figures = dict((t[0], t[2]) for t in bench.targets(report))
+    figures = dict((t[0], t[2]) for t in tables.targets(report))
     assert "worst single run" in figures["every QP/QPS p99 replan ≤ T_c·Δt"]
 
 
 def test_thesis_reference_data() -> None:
     """The published figures of Tables 5.2 and 5.4, as the module holds them."""
-    d = bench.DISSERTATION
-    assert set(d) == set(bench.SCENARIOS)
-    assert all(set(rows) == set(bench.FORMULATIONS) for rows in d.values())
-    assert d["itri_hrc"]["qp"] == bench.ThesisRow(252, 168, "1440", 228, 0.0938, 0.0718)
+    d = thesis.DISSERTATION
+    assert set(d) == set(config.SCENARIOS)
+    assert all(set(rows) == set(config.FORMULATIONS) for rows in d.values())
+    assert d["itri_hrc"]["qp"] == thesis.ThesisRow(252, 168, "1440", 228, 0.0938, 0.0718)
     assert d["two_link_hrc"]["qps"].inequalities == "10~28"
     assert d["itri_rrc"]["nlp"].mean_s == pytest.approx(19.912)
     assert d["two_link_rrc"]["nlp"].taylor_s is None
@@ -148,21 +150,21 @@ def test_thesis_reference_data() -> None:
 def test_register_adds_the_subcommand(tmp_path: Path) -> None:
     parser = argparse.ArgumentParser(prog="ellipsafe")
     sub = parser.add_subparsers(dest="command", required=True)
-    bench.register(sub)
+    bench_cli.register(sub)
     args = parser.parse_args(["bench", "--quick", "--out", str(tmp_path)])
-    assert args.func is bench.cmd_bench and args.quick and args.out == tmp_path
-    cfg = bench.config_from_args(args)
+    assert args.func is bench_cli.cmd_bench and args.quick and args.out == tmp_path
+    cfg = bench_cli.config_from_args(args)
     assert cfg.quick and cfg.max_steps is not None and cfg.nlp_replans == 3
-    assert cfg.scenarios == bench.SCENARIOS
+    assert cfg.scenarios == config.SCENARIOS
     args = parser.parse_args(["bench", "--scenarios", "itri_hrc", "--formulations", "qp"])
-    cfg = bench.config_from_args(args)
+    cfg = bench_cli.config_from_args(args)
     assert cfg.scenarios == ("itri_hrc",) and cfg.formulations == ("qp",) and not cfg.quick
     assert args.out == Path("runs/bench")
     assert (
         cfg.repeats == 3
-        and bench.config_from_args(parser.parse_args(["bench", "--quick"])).repeats == 1
+        and bench_cli.config_from_args(parser.parse_args(["bench", "--quick"])).repeats == 1
     )
-    assert bench.config_from_args(parser.parse_args(["bench", "--repeats", "5"])).repeats == 5
+    assert bench_cli.config_from_args(parser.parse_args(["bench", "--repeats", "5"])).repeats == 5
     for bad in ("0", "two"):
         with pytest.raises(SystemExit):
             parser.parse_args(["bench", "--repeats", bad])

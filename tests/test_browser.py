@@ -162,7 +162,7 @@ def _choose(page: Any, label: str, option: str, done: Callable[[], Any], tries: 
 
 @pytest.fixture
 def demo() -> Iterator[Any]:
-    from app.server import DemoApp
+    from app.web.server import DemoApp
 
     app = DemoApp("two_link_hrc", host="127.0.0.1", port=0, paced=True, loop=True)  # as serve
     try:
@@ -264,7 +264,7 @@ def test_the_run_loops_within_5_s_of_the_goal(browser: Any) -> None:
 
     from playwright.sync_api import expect
 
-    from app.server import DemoApp
+    from app.web.server import DemoApp
 
     app = DemoApp("two_link_hrc", host="127.0.0.1", port=0, paced=True, loop=True)
     try:
@@ -297,7 +297,7 @@ def test_the_page_explains_itself_and_fits_a_narrow_window(
 ) -> None:
     from playwright.sync_api import expect
 
-    from app.page import TITLE
+    from app.web.page import TITLE
 
     app = demo
     wide = _open(browser, app)

@@ -378,7 +378,7 @@ def test_run_realtime_logs_deadline_hits(tmp_path: Path) -> None:
     """``run --realtime`` plans with the T_c·Δt deadline; every replan records ``deadline_hit``."""
     import json
 
-    from app.cli import main
+    from app.cli.main import main
 
     out = tmp_path / "rt"
     assert main(["run", "two_link_rrc", "--formulation", "qp", "--steps", "5", "--realtime",
@@ -394,7 +394,7 @@ def test_default_run_folder_keeps_runs_with_other_options_apart(
     """Without ``--out`` a noisy (or cv, or real-time) run keeps the plain run's log."""
     import json
 
-    from app.cli import main
+    from app.cli.main import main
 
     monkeypatch.chdir(tmp_path)
     plain = ["run", "two_link_hrc", "--steps", "3"]

@@ -289,7 +289,7 @@ def test_docs_match_the_dockerfile() -> None:
     for key in ("interval", "timeout", "start-period", "retries"):
         assert f"{key} {options[key]}" in text or f"--{key}={options[key]}" in text, key
     assert "ELLIPSAFE_ROOT" in text and only("WORKDIR").args in text
-    from app.cli import build_parser
+    from app.cli.main import build_parser
 
     args = build_parser().parse_args(["serve"])
     assert (args.host, args.port) == ("127.0.0.1", port)  # the docs' "outside Docker" claim

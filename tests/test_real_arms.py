@@ -304,7 +304,7 @@ def test_panda_avoids_the_worker_and_reaches_its_goal(tmp_path: Path) -> None:
 def test_fit_robot_cli_on_an_arm_that_is_not_shipped(tmp_path: Path, capsys) -> None:
     """``ellipsafe fit-robot`` on the UR10: a spec that loads, one ellipsoid per moving link
     group, every vertex inside; bad arguments give one line and exit code 2."""
-    from app.cli import main
+    from app.cli.main import main
 
     out = tmp_path / "ur10.toml"
     urdf = "package://example-robot-data/robots/ur_description/urdf/ur10_robot.urdf"

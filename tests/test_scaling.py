@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app import scaling
-from app.cli import main
+from app.bench import config, scaling, scaling_report
+from app.cli.main import main
 from planner.scenario import load_scenario
 
-TINY = scaling.ScalingConfig(horizons=(3, 6), agent_counts=(2, 4), steps=4)
+TINY = config.ScalingConfig(horizons=(3, 6), agent_counts=(2, 4), steps=4)
 
 
 @pytest.fixture(scope="module")
@@ -88,14 +88,14 @@ def test_spheres_are_seeded_prefixes_inside_their_box() -> None:
 
 def test_loglog_slope_recovers_a_power_law() -> None:
     x = np.array([12.0, 24.0, 48.0, 96.0])
-    assert scaling.loglog_slope(x, 3.0 * x**1.5) == pytest.approx(1.5)
-    assert scaling.loglog_slope(x, 0.2 * x) == pytest.approx(1.0)
-    assert np.isnan(scaling.loglog_slope([1.0], [2.0]))
-    assert np.isnan(scaling.loglog_slope([1.0, 2.0], [float("nan"), 1.0]))
+    assert scaling_report.loglog_slope(x, 3.0 * x**1.5) == pytest.approx(1.5)
+    assert scaling_report.loglog_slope(x, 0.2 * x) == pytest.approx(1.0)
+    assert np.isnan(scaling_report.loglog_slope([1.0], [2.0]))
+    assert np.isnan(scaling_report.loglog_slope([1.0, 2.0], [float("nan"), 1.0]))
 
 
 def test_report_files(report: scaling.ScalingReport, tmp_path: Path) -> None:
-    md, csv_path, png = scaling.write_report(report, tmp_path / "out")
+    md, csv_path, png = scaling_report.write_report(report, tmp_path / "out")
     text = md.read_text(encoding="utf-8")
     assert text.count("\n| horizon |") == 4 and text.count("\n| agents |") == 4
     assert "horizon series, QP:" in text and "scaling.png" in text

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.cli import main
+from app.cli.main import main
 from planner.robot import load_robot
 from planner.scenario import load_scenario
 

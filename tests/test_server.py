@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.gui import (
+from app.web.labels import (
     CANDIDATES,
     DEFAULT_SIGMA,
     FORMULATIONS,
@@ -19,8 +19,9 @@ from app.gui import (
     noise_label,
     prediction_label,
 )
-from app.scene import lift
-from app.server import DemoApp, status_markdown
+from app.web.shapes import lift
+from app.web.server import DemoApp
+from app.web.status import status_markdown
 from planner.safety import evaluate
 
 QUAT_ID = np.array([1.0, 0.0, 0.0, 0.0])
@@ -369,7 +370,7 @@ def _assert_links_drawn_where_the_robot_is(app: DemoApp) -> None:
 
 
 def test_serve_command_line() -> None:
-    from app.cli import build_parser, main
+    from app.cli.main import build_parser, main
 
     args = build_parser().parse_args(["serve"])
     assert (args.scenario, args.host, args.port) == ("two_link_hrc", "127.0.0.1", 8080)
@@ -594,7 +595,7 @@ def test_the_loop_waits_while_a_handle_is_held(fresh: DemoApp) -> None:
 def test_drag_bounds_come_from_the_scenario() -> None:
     from types import SimpleNamespace
 
-    from app.server import drag_bounds
+    from app.web.session import drag_bounds
 
     bounds = SimpleNamespace(
         max_speed=np.array([2.0, 1.6, 1.6, 2.0]), max_acceleration=np.array([10.0, 8.0, 6.0, 9.0])
@@ -609,7 +610,7 @@ def test_a_flick_while_playing_is_followed_within_the_bounds(fresh: DemoApp) -> 
     2 m/s and 2.5 m/s² (the estimator's input), the status says the pointer outruns it, and it
     reaches the pointer. Paused, the same drag places the hand at once (as before)."""
     app = fresh
-    from app.server import drag_bounds
+    from app.web.session import drag_bounds
 
     max_speed, max_acc = drag_bounds(app.scenario, app.agents.groups["left_hand"])
     assert (max_speed, max_acc) == (2.0, 2.5)  # a person's declared defaults

@@ -28,9 +28,10 @@ import pytest
 import viser
 from websockets.sync.client import ClientConnection, connect
 
-from app.gui import NOISE_MODES
-from app.scene import lift
-from app.server import DemoApp, status_markdown
+from app.web.labels import NOISE_MODES
+from app.web.shapes import lift
+from app.web.server import DemoApp
+from app.web.status import status_markdown
 from planner.scenario import list_scenarios
 
 QUAT_ID = np.array([1.0, 0.0, 0.0, 0.0])

@@ -1,4 +1,4 @@
-"""The noise options of ``run`` and the Monte-Carlo ``sweep`` on Dask (app/noise_cli, app/sweep)."""
+"""The noise options of ``run`` and the Monte-Carlo ``sweep`` on Dask (app/cli, app/sweep)."""
 
 from __future__ import annotations
 
@@ -10,14 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.noise_cli import (
-    NOISE_MODES,
-    add_noise_arguments,
-    make_simulation,
-    noise_settings,
-    register_sweep,
-)
-from app.sweep import aggregate, ground_truth_si, markdown_table, read_runs, run_one
+from app.cli import sweep as sweep_cli
+from app.cli.argtypes import NOISE_MODES
+from app.cli.run import add_noise_arguments
+from app.headless import make_simulation, noise_settings
+from app.sweep.outputs import read_runs
+from app.sweep.table import aggregate, markdown_table
+from app.sweep.worker import ground_truth_si, run_one
 from planner.noise import MODES, NoisySimulation
 from planner.scenario import load_scenario
 from planner.simulation import RunOptions, Simulation
@@ -29,16 +28,19 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run")
     run.add_argument("scenario")
     add_noise_arguments(run)
-    register_sweep(sub)
+    sweep_cli.register(sub)
     return parser
 
 
 def test_modes_agree() -> None:
-    from app.noise_cli import MAX_SIGMA as CLI_MAX_SIGMA
+    from app.cli.argtypes import DEFAULT_ALPHA as CLI_ALPHA
+    from app.cli.argtypes import MAX_SIGMA as CLI_MAX_SIGMA
+    from planner.noise import DEFAULT_ALPHA
     from planner.scenario import MAX_SIGMA
 
     assert NOISE_MODES == MODES
     assert CLI_MAX_SIGMA == MAX_SIGMA
+    assert CLI_ALPHA == DEFAULT_ALPHA
 
 
 def test_noise_arguments_and_settings() -> None:
@@ -141,7 +143,7 @@ def test_a_sweep_runs_on_an_existing_scheduler(tmp_path: Path) -> None:
     in-process one) and names it in the command line of the table."""
     from dask.distributed import LocalCluster
 
-    from app.cli import main
+    from app.cli.main import main
 
     out = tmp_path / "sweep"
     with LocalCluster(
@@ -160,7 +162,7 @@ def test_a_sweep_runs_on_an_existing_scheduler(tmp_path: Path) -> None:
     "address", ["notanaddress", "tcp://", "tcp://host-without-port", "tcp://h:0", "tcp://h:99999"]
 )
 def test_a_malformed_scheduler_address_is_one_line(address: str, capsys) -> None:
-    from app.cli import main
+    from app.cli.main import main
 
     with pytest.raises(SystemExit) as exc:
         main(["sweep", "two_link_hrc", "--seeds", "1", "--noise-sigma", "0",
@@ -173,11 +175,11 @@ def test_a_malformed_scheduler_address_is_one_line(address: str, capsys) -> None
 def test_an_unreachable_scheduler_is_one_line(
     monkeypatch: pytest.MonkeyPatch, capsys, tmp_path: Path
 ) -> None:
-    import app.sweep
-    from app.cli import main
+    import app.sweep.cluster
+    from app.cli.main import main
 
     monkeypatch.chdir(tmp_path)  # the default --out is relative: runs/sweep_<scenario>
-    monkeypatch.setattr(app.sweep, "SCHEDULER_TIMEOUT_S", 1.0)
+    monkeypatch.setattr(app.sweep.cluster, "SCHEDULER_TIMEOUT_S", 1.0)
     argv = ["sweep", "two_link_hrc", "--seeds", "1", "--noise-sigma", "0", "--steps", "5",
             "--no-progress", "--scheduler", "tcp://127.0.0.1:1"]  # fmt: skip
     assert main(argv) == 2

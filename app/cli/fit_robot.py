@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from planner import urdf_packages
 from planner.exceptions import EllipsafeError, SpecError
 
 #: default acceleration limit per joint: this many times its URDF velocity limit (1/s)
@@ -53,6 +54,7 @@ def _positive(text: str) -> float:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``fit-robot`` sub-command to the ``ellipsafe`` parser."""
     p = sub.add_parser(
         "fit-robot",
         help="fit one ellipsoid coordinate per link (group) of a URDF and write a robot spec",
@@ -93,8 +95,6 @@ def _urdf_reference(urdf: str, out: Path) -> str:
     package), otherwise the path relative to the spec's folder."""
     if urdf.startswith("package://"):
         return urdf
-    from planner import urdf_packages
-
     path = Path(urdf).resolve()
     try:
         root = urdf_packages.package_dir("example-robot-data").resolve()
@@ -104,6 +104,8 @@ def _urdf_reference(urdf: str, out: Path) -> str:
 
 
 def cmd_fit_robot(args: argparse.Namespace) -> int:
+    """Fit the URDF's links, write the spec (checked by loading it) and print the fit."""
+    # yourdfpy, trimesh and SciPy's hull (~1 s) only when a robot is fitted
     from planner.fit import ACC_RULE_DOC, default_ee_link, fit_robot, spec_toml
     from planner.robot import load_robot
 
