@@ -426,3 +426,18 @@ def test_json_outputs_are_strict_json(tmp_path: Path) -> None:
     assert dumps({"a": [0.1, 2]}) == json.dumps({"a": [0.1, 2]})
     write_json(tmp_path / "s.json", doc, indent=2)
     json.loads((tmp_path / "s.json").read_text(), parse_constant=pytest.fail)
+
+
+def test_building_the_parser_stays_light() -> None:
+    """``ellipsafe --help`` and a bad argument answer at once: a sub-command imports the planner,
+    viser, Dask and matplotlib only when it runs (the lazy imports in app/cli/)."""
+    probe = (
+        "import sys\n"
+        "from app.cli.main import build_parser\n"
+        "build_parser().parse_args(['run', 'two_link_hrc'])\n"
+        "heavy = ('cvxpy', 'scipy', 'viser', 'dask', 'matplotlib', 'planner.simulation')\n"
+        "heavy = [m for m in heavy if m in sys.modules]\n"
+        "assert not heavy, heavy\n"
+    )
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr

@@ -19,8 +19,8 @@ from app.web.labels import (
     noise_label,
     prediction_label,
 )
-from app.web.shapes import lift
 from app.web.server import DemoApp
+from app.web.shapes import lift
 from app.web.status import status_markdown
 from planner.safety import evaluate
 

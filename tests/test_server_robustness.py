@@ -29,8 +29,8 @@ import viser
 from websockets.sync.client import ClientConnection, connect
 
 from app.web.labels import NOISE_MODES
-from app.web.shapes import lift
 from app.web.server import DemoApp
+from app.web.shapes import lift
 from app.web.status import status_markdown
 from planner.scenario import list_scenarios
 
