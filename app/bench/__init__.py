@@ -24,7 +24,6 @@ plan came closest to S_a):
   ``qp._compiled.solver.solve()`` after the update, all warm-started on the same data.
 
 The first replan of every run (CVXPY canonicalisation and OSQP setup happen there) is left out of
-the statistics and reported in its own column. Run from the CLI (``ellipsafe bench``) or as
 the statistics and reported in its own column.
 
 The modules: :mod:`~app.bench.config` (what a bench covers), :mod:`~app.bench.thesis` (the

@@ -113,7 +113,7 @@ def run_case(
     realtime: bool = False,
     prediction: str = "point",
 ) -> CaseResult:
-    """Run one scenario with one formulation and measure it (see the module docstring).
+    """Run one scenario with one formulation and measure it (see :mod:`app.bench`).
 
     Args:
         name: scenario name or path.

@@ -32,6 +32,8 @@ import numpy as np
 import viser
 
 from app.web.scene_nodes import (
+    GRID_SIZE,
+    GROUPS,
     MEASURED_COLOR,
     PLAN_COLOR,
     TRACE_COLOR,
@@ -100,7 +102,35 @@ class SceneView(SceneNodes):
         on_drag: DragHandler,
         root: str = "/scene",
     ):
-        super().__init__(server, scenario, agents, on_drag, root)
+        self.server = server
+        self.root = root
+        self.robot = scenario.robot
+        self.m = int(self.robot.task_dim)
+        self.planar = self.m == 2
+        self.agents = agents
+        self._nodes: list[Any] = []
+        self._dragging: set[str] = set()
+        self._agent_colors: list[tuple[int, int, int] | None] = []
+        self.show_ellipsoids = True
+        self.show_contours = True
+        scene = server.scene
+        self.root_frame = self._add(scene.add_frame(root, show_axes=False))
+        self._add(
+            scene.add_grid(
+                self.n("grid"),
+                GRID_SIZE,
+                GRID_SIZE,
+                plane="xy",
+                cell_size=0.1,
+                section_size=0.5,
+            )
+        )
+        for group in GROUPS:
+            self._add(scene.add_frame(self.n(group), show_axes=False))
+        self._build_robots(scenario)
+        self._build_link_ellipsoids()
+        self._build_agents()
+        self._build_handles(on_drag)
         self._build_markers(scenario)
 
     def _build_markers(self, scenario: Any) -> None:

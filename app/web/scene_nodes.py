@@ -52,46 +52,17 @@ def _load_urdf(robot: Any) -> Any:
 
 
 class SceneNodes:
-    """The nodes of one scenario but the markers and paths, created under ``root`` (see
-    :class:`~app.web.scene.SceneView` for the arguments)."""
+    """The builders of the nodes of one scenario, under ``root`` (called by
+    :class:`~app.web.scene.SceneView`, which sets the attributes below)."""
 
-    def __init__(
-        self,
-        server: viser.ViserServer,
-        scenario: Any,
-        agents: Any,
-        on_drag: DragHandler,
-        root: str = "/scene",
-    ):
-        self.server = server
-        self.root = root
-        self.robot = scenario.robot
-        self.m = int(self.robot.task_dim)
-        self.planar = self.m == 2
-        self.agents = agents
-        self._nodes: list[Any] = []
-        self._dragging: set[str] = set()
-        self._agent_colors: list[tuple[int, int, int] | None] = []
-        self.show_ellipsoids = True
-        self.show_contours = True
-        scene = server.scene
-        self.root_frame = self._add(scene.add_frame(root, show_axes=False))
-        self._add(
-            scene.add_grid(
-                self.n("grid"),
-                GRID_SIZE,
-                GRID_SIZE,
-                plane="xy",
-                cell_size=0.1,
-                section_size=0.5,
-            )
-        )
-        for group in GROUPS:
-            self._add(scene.add_frame(self.n(group), show_axes=False))
-        self._build_robots(scenario)
-        self._build_link_ellipsoids()
-        self._build_agents()
-        self._build_handles(on_drag)
+    server: viser.ViserServer
+    root: str
+    robot: Any
+    planar: bool
+    agents: Any
+    _nodes: list[Any]
+    _dragging: set[str]
+    _agent_colors: list[tuple[int, int, int] | None]
 
     # -- construction -------------------------------------------------------------------------
 
