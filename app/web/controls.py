@@ -11,8 +11,7 @@ from app.web.labels import SPEED_RANGE
 from app.web.session import load
 from app.web.status import sensor_text
 from app.web.view import DemoView
-from planner import list_scenarios
-from planner.simulation import RunOptions
+from planner import RunOptions, list_scenarios
 
 
 class DemoControls(DemoView):

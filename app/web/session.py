@@ -9,10 +9,9 @@ from typing import Any
 import numpy as np
 
 from app.web.labels import DEFAULT_SIGMA, SIGMA_RANGE
-from planner import Scenario, Simulation, evaluate, load_scenario
+from planner import RunOptions, Scenario, Simulation, evaluate, load_scenario
 from planner.interaction import InteractiveAgents
 from planner.noise import NoisySimulation
-from planner.simulation import RunOptions
 
 
 def drag_bounds(scenario: Scenario, group_indices: Any) -> tuple[float, float]:

@@ -25,10 +25,9 @@ from app.web.live_plots import LivePlots
 from app.web.scene import SceneView
 from app.web.scene_nodes import TRACE_POINTS
 from app.web.session import load
-from planner import Scenario
+from planner import RunOptions, Scenario
 from planner.interaction import InteractiveAgents
 from planner.noise import NoisySimulation
-from planner.simulation import RunOptions
 
 MESSAGE_S = 12.0  # s a message stays in the panel
 
