@@ -378,7 +378,7 @@ def test_run_realtime_logs_deadline_hits(tmp_path: Path) -> None:
     """``run --realtime`` plans with the T_c·Δt deadline; every replan records ``deadline_hit``."""
     import json
 
-    from app.cli import main
+    from app.cli.main import main
 
     out = tmp_path / "rt"
     assert main(["run", "two_link_rrc", "--formulation", "qp", "--steps", "5", "--realtime",
@@ -394,7 +394,7 @@ def test_default_run_folder_keeps_runs_with_other_options_apart(
     """Without ``--out`` a noisy (or cv, or real-time) run keeps the plain run's log."""
     import json
 
-    from app.cli import main
+    from app.cli.main import main
 
     monkeypatch.chdir(tmp_path)
     plain = ["run", "two_link_hrc", "--steps", "3"]
@@ -426,3 +426,18 @@ def test_json_outputs_are_strict_json(tmp_path: Path) -> None:
     assert dumps({"a": [0.1, 2]}) == json.dumps({"a": [0.1, 2]})
     write_json(tmp_path / "s.json", doc, indent=2)
     json.loads((tmp_path / "s.json").read_text(), parse_constant=pytest.fail)
+
+
+def test_building_the_parser_stays_light() -> None:
+    """``ellipsafe --help`` and a bad argument answer at once: a sub-command imports the planner,
+    viser, Dask and matplotlib only when it runs (the lazy imports in app/cli/)."""
+    probe = (
+        "import sys\n"
+        "from app.cli.main import build_parser\n"
+        "build_parser().parse_args(['run', 'two_link_hrc'])\n"
+        "heavy = ('cvxpy', 'scipy', 'viser', 'dask', 'matplotlib', 'planner.simulation')\n"
+        "heavy = [m for m in heavy if m in sys.modules]\n"
+        "assert not heavy, heavy\n"
+    )
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
