@@ -1,6 +1,7 @@
 """Fitted ellipsoid coordinates: minimum-volume enclosing ellipsoids of a URDF's collision geometry.
 
-``ellipsafe fit-robot URDF`` (app/cli.py) turns any serial arm into a robot spec. Links that no
+``ellipsafe fit-robot URDF`` (app/cli/fit_robot.py) turns any serial arm into a robot spec. Links
+that no
 joint of the chain moves relative to each other (a link and everything fixed to it: the Panda's
 link 7, flange, hand and fingers) form one *group*; each group gets one ellipsoid coordinate,
 attached to the group's first link, that encloses every collision vertex of the group:

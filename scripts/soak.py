@@ -243,7 +243,7 @@ class _Driver:
         app.on_drag(group, "end", end, QUAT_ID)
         self.count("drag")
         # the app applies queued drag events at its next step or frame; wait for that, so that a
-        # scenario switch cannot overtake them (app/server.py keeps them across a switch)
+        # scenario switch cannot overtake them (app/web keeps them across a switch)
         deadline = time.monotonic() + 10.0  # (a loaded machine draws late)
         while app._drag_events and time.monotonic() < deadline:
             time.sleep(0.01)

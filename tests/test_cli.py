@@ -249,7 +249,7 @@ FILE_CASES = [
     ),
 ]
 
-# argparse prints its usage (several lines) before "error: argument ...". app/cli.py needs a
+# argparse prints its usage (several lines) before "error: argument ...". app/cli/ needs a
 # parser whose error() prints one line to honour "one line" for bad arguments too.
 ARGPARSE_CASES = [
     Case("steps-zero", args("run", "two_link_hrc", "--steps", "0", names=("--steps",))),

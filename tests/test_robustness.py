@@ -94,7 +94,7 @@ class RandomAgents:
             elif s.placement == "overlap":
                 centers[i] = centers[max(i - 1, 0)] + s.offset  # on top of the previous one
             else:  # a new random place near the robot at every step
-                rng = np.random.default_rng([s.seed, step])
+                rng = np.random.default_rng([s.seed, abs(step), int(step < 0)])  # (−T_c: priming)
                 centers[i] = rng.uniform(-0.8, 0.8, m)
         matrices = ellipsoid_matrices(self.rotations(step), self.radii)
         velocities = np.array([s.velocity for s in self.specs])

@@ -34,13 +34,16 @@ def _parser() -> argparse.ArgumentParser:
 
 def test_modes_agree() -> None:
     from app.cli.argtypes import DEFAULT_ALPHA as CLI_ALPHA
+    from app.cli.argtypes import DEFAULT_PREDICTION as CLI_PREDICTION
     from app.cli.argtypes import MAX_SIGMA as CLI_MAX_SIGMA
     from planner.noise import DEFAULT_ALPHA
     from planner.scenario import MAX_SIGMA
+    from planner.simulation import DEFAULT_PREDICTION
 
     assert NOISE_MODES == MODES
     assert CLI_MAX_SIGMA == MAX_SIGMA
     assert CLI_ALPHA == DEFAULT_ALPHA
+    assert CLI_PREDICTION == DEFAULT_PREDICTION
 
 
 def test_noise_arguments_and_settings() -> None:
@@ -187,3 +190,12 @@ def test_an_unreachable_scheduler_is_one_line(
     assert len(err.splitlines()) == 1
     assert "--scheduler tcp://127.0.0.1:1: no Dask scheduler answered within 1 s" in err
     assert not (tmp_path / "runs").exists()  # the sweep never ran: no empty output folder left
+
+
+def test_the_printed_command_repeats_the_prediction() -> None:
+    """The table's header is a command that reruns the sweep: a set sweep's says so (it
+    printed the point command)."""
+    base = ["sweep", "two_link_hrc", "--seeds", "2", "--noise-sigma", "0.005", "--handling", "kf"]
+    with_set = sweep_cli.sweep_command(_parser().parse_args([*base, "--prediction", "set"]))
+    assert "--prediction set" in with_set
+    assert "--prediction" not in sweep_cli.sweep_command(_parser().parse_args(base))

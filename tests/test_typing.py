@@ -1,4 +1,4 @@
-"""mypy finds no error in app/ (configured in pyproject.toml's [tool.mypy]; planner/ follows)."""
+"""mypy finds no error in app/ and planner/ (configured in pyproject.toml's [tool.mypy])."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def test_mypy_app_is_clean(tmp_path: Path) -> None:
+def test_mypy_is_clean(tmp_path: Path) -> None:
     res = subprocess.run(
-        [sys.executable, "-m", "mypy", "--cache-dir", str(tmp_path / "cache"), "app"],
+        [sys.executable, "-m", "mypy", "--cache-dir", str(tmp_path / "cache")],
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -18,6 +18,8 @@ DEFAULT_ALPHA = 0.05
 #: Largest σ accepted (m, or rad on a master's joints): 1e300 overflowed the safety index.
 #: The same as :data:`planner.scenario.MAX_SIGMA`.
 MAX_SIGMA = 1.0
+#: The agent prediction of a run that names none (:data:`planner.simulation.DEFAULT_PREDICTION`).
+DEFAULT_PREDICTION = "point"
 #: Largest ``sweep --seeds``: the runs are listed up front (99999999999999999999 filled 23 GB).
 MAX_SEEDS = 100_000
 
@@ -131,7 +133,7 @@ def scheduler_address(text: str) -> str:
 
 
 def add_prediction_argument(
-    p: argparse.ArgumentParser, default: str = "point", note: str = ""
+    p: argparse.ArgumentParser, default: str = DEFAULT_PREDICTION, note: str = ""
 ) -> None:
     """``--prediction set|point`` (``RunOptions.prediction``)."""
     p.add_argument(
