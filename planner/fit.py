@@ -1,10 +1,9 @@
 """Fitted ellipsoid coordinates: minimum-volume enclosing ellipsoids of a URDF's collision geometry.
 
 ``ellipsafe fit-robot URDF`` (app/cli/fit_robot.py) turns any serial arm into a robot spec. Links
-that no
-joint of the chain moves relative to each other (a link and everything fixed to it: the Panda's
-link 7, flange, hand and fingers) form one *group*; each group gets one ellipsoid coordinate,
-attached to the group's first link, that encloses every collision vertex of the group:
+that no joint of the chain moves relative to each other (a link and everything fixed to it: the
+Panda's link 7, flange, hand and fingers) form one *group*; each group gets one ellipsoid
+coordinate, attached to the group's first link, that encloses every collision vertex of the group:
 
 1. the collision geometry of each link (meshes, boxes, cylinders, spheres, each at its origin and
    mesh scale) as points in the group's link frame; cylinders and spheres as circumscribed
