@@ -165,7 +165,11 @@ def planner_config(scenario: Scenario, options: RunOptions) -> PlannerConfig:
         lookahead_steps=int(
             p["lookahead_steps"] if options.lookahead is None else options.lookahead
         ),
-        jerk_limit=p.get("jerk_limit", PlannerConfig.jerk_limit),
+        # the dissertation's problem (no jerk bound) with one predicted motion; the limit with
+        # the set, whose fallbacks need it (docs/prediction_set.md, "The jerk limit")
+        jerk_limit=p.get(
+            "jerk_limit", PlannerConfig.jerk_limit if options.prediction == "set" else None
+        ),
     )
 
 
