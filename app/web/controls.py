@@ -146,6 +146,9 @@ class DemoControls(DemoView):
         try:
             if name not in list_scenarios():  # a browser may only pick a shipped scenario
                 raise ValueError(f"unknown scenario {name!r}")
+            # a number still being typed belongs to the scenario being left: forget it before
+            # the (slow) load, or its timer, firing meanwhile, would apply it to the new one
+            self.panel.forget_typing()
             prediction = self.sim.options.prediction
             loaded = load(name, RunOptions(stop_at_goal=False, prediction=prediction))
         except Exception:

@@ -99,9 +99,6 @@ class ControlPanel(PanelInputs):
 
         @self._guard
         def on_scenario(_: Any) -> None:
-            # a number still being typed belongs to the scenario being left: forget it before
-            # the (slow) load, or its timer, firing meanwhile, would apply it to the new one
-            self.forget_typing()
             self.actions.select_scenario(str(self.scenario.value))
 
         @self._guard
