@@ -65,7 +65,7 @@ def default_run_folder(
         parts.append(f"steps{args.steps}")
     if args.estimator != "ca":
         parts.append(args.estimator)
-    if args.prediction != "point":
+    if args.prediction is not None:  # given: the default depends on the noise mode
         parts.append(args.prediction)
     if args.realtime:
         parts.append("rt")

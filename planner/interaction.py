@@ -552,6 +552,8 @@ class InteractiveAgents:
         """Ground truth at control step ``step``: scripted agents, held groups where held."""
         if self.kind == "robot":
             return self._master_snapshot(step)
+        if step < 0:  # a look before the start (a set estimator's first measurement) leaves
+            return self.inner.snapshot(step)  # no trace: no drag velocity from it, no follow
         self._follow(step)
         base = self.inner.snapshot(step)
         if not self._holds:

@@ -191,6 +191,11 @@ def make_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) ->
 SET_MODES: tuple[str, ...] = ("kf",)
 
 
+def takes_set(mode: str | None, agents_kind: str) -> bool:
+    """Whether the sensing mode (None: exact) can plan against a prediction set."""
+    return mode is None or (mode in SET_MODES and agents_kind != "robot")
+
+
 def set_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) -> Any:
     """The estimation block of a noise mode with ``prediction="set"``."""
     if mode not in SET_MODES:
@@ -298,6 +303,13 @@ class NoisySimulation(Simulation):
         if self.mode in CHANCE_MODES and options.candidate != 2:
             return dataclasses.replace(options, candidate=2)
         return options
+
+    def default_prediction(self) -> str:
+        """The set with exact sensing and with the modes of :data:`SET_MODES` on people; the
+        dissertation's point prediction with the other modes, and with noise on a robot."""
+        if takes_set(self.mode, self.scenario.agents.kind):
+            return super().default_prediction()
+        return "point"
 
     def _mode_estimator(self) -> Any:
         if self.mode is None:

@@ -28,8 +28,9 @@ from planner.scenario import Scenario
 from planner.world import as_master
 
 PREDICTIONS = ("set", "point")
-#: The agent prediction of a run that names none (RunOptions, the CLI, the browser).
-DEFAULT_PREDICTION = "point"
+#: The agent prediction of a run that names none (RunOptions, the CLI, the browser), wherever
+#: the sensing can take a set (:meth:`Simulation.default_prediction`; docs/prediction_set.md).
+DEFAULT_PREDICTION = "set"
 #: SI above S_a by more than this counts as a violation in the summary (silent or agent-caused)
 VIOLATION_TOL = 1e-3
 GOAL_TOL = 0.01  # m: end-effector within 1 cm of the goal ...
@@ -96,8 +97,9 @@ class RunOptions:
     lookahead: int | None = None
     # Agent prediction the plans are verified against: "set" (planner.prediction_set: every
     # motion within the scenario's declared agent bounds) or "point" (one predicted motion,
-    # the dissertation's section 4.2). DEFAULT_PREDICTION: docs/prediction_set.md.
-    prediction: str = DEFAULT_PREDICTION
+    # the dissertation's section 4.2). None: DEFAULT_PREDICTION where the sensing can take a
+    # set, else point (Simulation.default_prediction); the simulation's options hold the choice.
+    prediction: str | None = None
 
 
 @dataclass
@@ -200,7 +202,7 @@ class Simulation:
         sensor: Callable[[int, Any], np.ndarray] | None = None,
     ) -> None:
         self.scenario = scenario
-        self.options = options or RunOptions()
+        self.options = self._resolved(options or RunOptions())
         self.sensor = sensor
         self.robot = scenario.robot
         self.config = planner_config(scenario, self.options)
@@ -226,6 +228,16 @@ class Simulation:
             self.decision.goal = dataclasses.replace(self.decision.goal, q=self.scenario.q_goal)
         self.monitor = BoundsMonitor(self.scenario)
         self._prime_set_estimator()
+
+    def default_prediction(self) -> str:
+        """The prediction of options that name none: :data:`DEFAULT_PREDICTION` (exact sensing
+        can always take a set; noise modes decide in :class:`planner.noise.NoisySimulation`)."""
+        return DEFAULT_PREDICTION
+
+    def _resolved(self, options: RunOptions) -> RunOptions:
+        if options.prediction is None:
+            return dataclasses.replace(options, prediction=self.default_prediction())
+        return options
 
     def _make_estimator(self) -> Any:
         """The estimation block of this simulation (exact sensing here; noise in subclasses)."""
@@ -272,7 +284,9 @@ class Simulation:
         """Switch formulation / candidate / S_a / k_msi / prediction; takes effect at the next
         replan. A new prediction rebuilds the estimator (its history is lost; a set estimator
         measures once more, one sensor period back); an impossible combination (a set with a
-        point-only noise mode) raises ValueError and changes nothing."""
+        point-only noise mode) raises ValueError and changes nothing. A prediction of None is
+        :meth:`default_prediction`."""
+        options = self._resolved(options)
         if options == self.options:
             return
         old = self.options
@@ -288,10 +302,18 @@ class Simulation:
         self.decision = make_decision_maker(self.scenario, self.config)
         if estimator is not None:
             self.estimator = estimator
-            self._prime_set_estimator()
+            if self.step_index == 0:  # later the past is not asked for: the first replan
+                self._prime_set_estimator()  # covers every velocity within the bounds
         attract = getattr(self.decision, "attract_joint_goal", None)
         if self.log.stall.joint_goal_step is not None and attract is not None:
             attract(True)  # the attraction this run switched on stays on
+
+    @property
+    def prediction_kind(self) -> str:
+        """What the plans are verified against: "set" or "point" (the options' prediction,
+        which :meth:`__init__` and :meth:`set_options` resolve)."""
+        assert self.options.prediction is not None
+        return self.options.prediction
 
     @property
     def t(self) -> float:

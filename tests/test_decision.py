@@ -19,7 +19,7 @@ from tests.reference import momentum_gradient
 
 
 def _sim(name: str, formulation: str) -> Simulation:
-    return Simulation(load_scenario(name), RunOptions(formulation=formulation))
+    return Simulation(load_scenario(name), RunOptions(prediction="point", formulation=formulation))
 
 
 def test_no_recanonicalization_across_replans(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -74,7 +74,9 @@ def test_qps_selection_is_the_brute_force_set_of_almost_active_rows() -> None:
 @pytest.mark.parametrize("candidate", [1, 2])
 def test_scaled_rows_have_the_feasible_set_of_the_thesis_rows(candidate: int) -> None:
     scenario = load_scenario("two_link_hrc")
-    base = planner_config(scenario, RunOptions(formulation="qp", candidate=candidate))
+    base = planner_config(
+        scenario, RunOptions(prediction="point", formulation="qp", candidate=candidate)
+    )
     cfg_t = replace(base, rows="thesis")
     cfg_s = replace(base, rows="scaled", backoff=0.0)
     goal = None
@@ -252,7 +254,7 @@ def test_a_spent_deadline_ends_the_replan_with_a_verified_plan_or_a_fallback() -
     """With a 1 µs budget every replan is late: one pass, no evasive solve, no exception, a plan
     within the limits; without a deadline the same run hits none."""
     scenario = load_scenario("two_link_rrc")
-    sim = Simulation(scenario, RunOptions(formulation="qp", realtime=True))
+    sim = Simulation(scenario, RunOptions(prediction="point", formulation="qp", realtime=True))
     sim.decision.config = replace(sim.decision.config, deadline_s=1e-6)
     evasive: list[int] = []
     original = sim.decision._evade
@@ -267,7 +269,7 @@ def test_a_spent_deadline_ends_the_replan_with_a_verified_plan_or_a_fallback() -
     qd = np.array([s.qd for s in sim.log.steps])
     assert np.all((q >= robot.q_lower) & (q <= robot.q_upper))
     assert np.all(np.abs(qd) <= robot.qd_limit)
-    plain = Simulation(scenario, RunOptions(formulation="qp"))
+    plain = Simulation(scenario, RunOptions(prediction="point", formulation="qp"))
     plain.run(20)
     assert not any(r["deadline_hit"] for r in plain.log.replans)
 
@@ -283,7 +285,10 @@ def test_lookahead_rows_linearise_the_parked_robot_against_the_nearest_agents(
     from planner.decision import LOOKAHEAD_AGENTS, _momentum_bound
 
     scenario = load_scenario("two_link_hrc")  # 8 agent ellipsoids: the selection matters
-    sim = Simulation(scenario, RunOptions(formulation="qp", candidate=candidate, lookahead=16))
+    sim = Simulation(
+        scenario,
+        RunOptions(prediction="point", formulation="qp", candidate=candidate, lookahead=16),
+    )
     for _ in range(90):  # the left hand is on its way towards the robot
         sim.step()
     dm: DecisionMaker = sim.decision
@@ -347,7 +352,10 @@ def test_the_nlp_falls_back_without_a_soft_twin() -> None:
 def test_qps_adds_rows_it_left_out_without_relinearising(monkeypatch: pytest.MonkeyPatch) -> None:
     """A QPS plan that violates only rows outside its QP gets them added and is solved again
     around the same linearisation: one linearisation for both passes, no back-off added."""
-    sim = Simulation(load_scenario("two_link_rrc"), RunOptions(formulation="qps", candidate=1))
+    sim = Simulation(
+        load_scenario("two_link_rrc"),
+        RunOptions(prediction="point", formulation="qps", candidate=1),
+    )
     dm: DecisionMaker = sim.decision
     calls = {"rows": 0, "passes": []}
     real_rows, real_candidate = dm._safety_rows, dm._candidate
@@ -398,7 +406,7 @@ def test_a_reset_run_repeats_a_fresh_run(name: str, formulation: str) -> None:
     history too (warm start, stall, a grown QPS block): the rerun is bit-identical to a fresh
     Simulation's run. (It differed from step 3 on itri_rrc QP, by up to 7e-4 rad.)"""
     scenario = load_scenario(name)
-    options = RunOptions(formulation=formulation, stop_at_goal=False)
+    options = RunOptions(prediction="point", formulation=formulation, stop_at_goal=False)
 
     def states(sim: Simulation) -> np.ndarray:
         return np.array([s.q for s in sim.run(max_steps=150).steps])

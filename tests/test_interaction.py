@@ -275,6 +275,21 @@ def test_a_flicked_group_moves_as_a_person_could_and_the_estimator_sees_that() -
     assert agents.outrun == set()
 
 
+def test_a_look_before_the_start_leaves_no_trace() -> None:
+    """A set estimator first measures one sensor period before the start; a group then placed
+    at the start (a drag while paused) must not move at the jump over that period (it read as
+    7 m/s, and the true SI as 101)."""
+    agents = InteractiveAgents(_worker(), DT, motion_bounds={"body": (0.5, 4.0)})
+    agents.limit_motion = False  # paused
+    before = agents.snapshot(-3).centers.copy()
+    anchor = agents.anchors()["body"]
+    agents.grab("body", anchor.position, anchor.rotation)
+    agents.drag("body", anchor.position + np.array([-0.4, 0.0]))
+    snap = agents.snapshot(0)
+    np.testing.assert_allclose(snap.centers[1:], before[1:] + np.array([-0.4, 0.0]), atol=1e-12)
+    np.testing.assert_array_equal(snap.velocities[1:], 0.0)
+
+
 def test_a_turned_group_turns_within_the_bounds() -> None:
     """A quarter turn of the body about its handle in one event: no point of the group (centre
     plus radius) moves faster than the speed bound; it ends turned by 90°."""

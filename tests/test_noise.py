@@ -50,7 +50,9 @@ def test_seeded_sensor_repeats_and_has_the_stated_std(two_link_hrc) -> None:
 
 def test_noisy_simulation_repeats_for_a_seed(two_link_hrc) -> None:
     def run(seed: int):
-        sim = make_noisy_simulation(two_link_hrc, RunOptions(), mode="kf", sigma=0.01, seed=seed)
+        sim = make_noisy_simulation(
+            two_link_hrc, RunOptions(prediction="point"), mode="kf", sigma=0.01, seed=seed
+        )
         sim.run(10)
         return sim
 
@@ -81,7 +83,9 @@ def test_constant_velocity_estimate_has_the_derived_velocity_noise() -> None:
 
 @pytest.mark.parametrize("mode", MODES)
 def test_noisy_simulation_modes(two_link_hrc, mode: str) -> None:
-    sim = make_noisy_simulation(two_link_hrc, RunOptions(), mode=mode, sigma=0.005, seed=1)
+    sim = make_noisy_simulation(
+        two_link_hrc, RunOptions(prediction="point"), mode=mode, sigma=0.005, seed=1
+    )
     assert isinstance(sim, NoisySimulation)
     sim.run(7)
     pred = sim.prediction
@@ -95,12 +99,14 @@ def test_noisy_simulation_modes(two_link_hrc, mode: str) -> None:
     sim.reset()  # a fresh estimator of the same kind
     assert type(sim.estimator) is type(estimator) and sim.estimator is not estimator
     assert sim.log.steps == []
-    sim.set_options(RunOptions(candidate=1))
+    sim.set_options(RunOptions(prediction="point", candidate=1))
     assert sim.config.safety.candidate == (2 if chance else 1)
 
 
 def test_chance_without_noise_plans_against_the_agents_themselves(two_link_hrc) -> None:
-    sim = make_noisy_simulation(two_link_hrc, RunOptions(), mode="chance", sigma=0.0)
+    sim = make_noisy_simulation(
+        two_link_hrc, RunOptions(prediction="point"), mode="chance", sigma=0.0
+    )
     sim.run(4)
     pred = sim.prediction
     assert pred is not None
@@ -112,7 +118,9 @@ def test_chance_without_noise_plans_against_the_agents_themselves(two_link_hrc) 
 @pytest.mark.parametrize("mode", MODES)
 def test_master_robot_noise_is_on_the_joints(mode: str) -> None:
     scenario = load_scenario("two_link_rrc")
-    sim = make_noisy_simulation(scenario, RunOptions(), mode=mode, sigma=0.005, seed=2)
+    sim = make_noisy_simulation(
+        scenario, RunOptions(prediction="point"), mode=mode, sigma=0.005, seed=2
+    )
     seen = []
     sensor = sim.sensor
     sim.sensor = lambda k, q: seen.append((k, q.copy())) or sensor(k, q)
@@ -144,8 +152,8 @@ def test_noise_can_be_switched_during_a_run(two_link_hrc) -> None:
     from planner.decision import DecisionMaker
     from planner.simulation import Simulation
 
-    sim = NoisySimulation(two_link_hrc, RunOptions(), mode=None)
-    plain = Simulation(two_link_hrc, RunOptions())
+    sim = NoisySimulation(two_link_hrc, RunOptions(prediction="point"), mode=None)
+    plain = Simulation(two_link_hrc, RunOptions(prediction="point"))
     sim.run(24)
     plain.run(24)
     np.testing.assert_array_equal(sim.z, plain.z)
@@ -181,7 +189,7 @@ def test_noise_can_be_switched_during_a_run(two_link_hrc) -> None:
 def test_the_estimator_is_kept_unless_its_mode_or_values_change(two_link_hrc) -> None:
     """set_noise rebuilds the estimator (losing the agents' history) only when the mode changes
     or a value that mode uses does: σ in kf and the chance modes, α in the chance modes."""
-    sim = NoisySimulation(two_link_hrc, RunOptions(), mode=None)
+    sim = NoisySimulation(two_link_hrc, RunOptions(prediction="point"), mode=None)
     sim.run(9)
 
     def rebuilt(mode: str | None, sigma: float, alpha: float | None = None) -> bool:

@@ -307,12 +307,44 @@ def test_a_hand_that_stops_ahead_of_the_robot_is_no_silent_violation() -> None:
     assert all(s.inside_set for s in log.steps if s.inside_set is not None)
 
 
+@pytest.mark.parametrize(
+    ("scenario", "mode", "expected"),
+    [
+        ("two_link_hrc", None, "set"),  # exact sensing
+        ("two_link_rrc", None, "set"),
+        ("two_link_hrc", "kf", "set"),  # the filter's covariance in the set
+        ("two_link_hrc", "none", "point"),  # the dissertation's references
+        ("two_link_hrc", "chance", "point"),
+        ("two_link_hrc", "kf_chance", "point"),
+        ("two_link_rrc", "kf", "point"),  # no set with noise on a master robot
+    ],
+)
+def test_a_run_that_names_no_prediction_takes_the_set_where_its_sensing_can(
+    scenario: str, mode: str | None, expected: str
+) -> None:
+    from planner.kalman import KalmanSetEstimator
+    from planner.noise import NoisySimulation
+    from planner.prediction_set import JointSpaceSetEstimator, TaskSpaceSetEstimator
+
+    sc = load_scenario(scenario)
+    sim = NoisySimulation(sc, RunOptions(), mode=mode, sigma=0.005)
+    assert sim.options.prediction == sim.prediction_kind == expected
+    set_estimators = (TaskSpaceSetEstimator, JointSpaceSetEstimator, KalmanSetEstimator)
+    assert isinstance(sim.estimator, set_estimators) == (expected == "set")
+    assert (sim.config.jerk_limit is not None) == (expected == "set")
+    if mode is None:  # the plain simulation agrees
+        assert Simulation(sc).prediction_kind == "set"
+    if expected == "point" and mode is not None:  # naming the set is refused, not overridden
+        with pytest.raises(ValueError, match="prediction"):
+            NoisySimulation(sc, RunOptions(prediction="set"), mode=mode, sigma=0.005)
+
+
 def test_switching_the_prediction_during_a_run_rebuilds_the_estimator() -> None:
     from planner.noise import NoisySimulation
     from planner.prediction_set import TaskSpaceSetEstimator
 
     sc = load_scenario("two_link_hrc")
-    sim = NoisySimulation(sc, RunOptions(), mode=None, sigma=0.0)
+    sim = NoisySimulation(sc, RunOptions(prediction="point"), mode=None, sigma=0.0)
     for _ in range(4):
         sim.step()
     assert sim.prediction is not None and sim.prediction.set is None

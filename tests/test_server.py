@@ -23,6 +23,7 @@ from app.web.server import DemoApp
 from app.web.shapes import lift
 from app.web.status import status_markdown
 from planner.safety import evaluate
+from planner.simulation import DEFAULT_PREDICTION
 
 QUAT_ID = np.array([1.0, 0.0, 0.0, 0.0])
 
@@ -41,9 +42,9 @@ def fresh(app: DemoApp) -> DemoApp:
     app.pause()
     if app.scenario.name != "two_link_hrc":
         app.panel.scenario.value = "two_link_hrc"
-    app.panel.prediction.value = prediction_label("point")
     app.panel.noise.value = noise_label(None)  # exact sensing (before the candidate: chance
-    app.panel.sigma.value = DEFAULT_SIGMA  # modes keep candidate 2)
+    app.panel.sigma.value = DEFAULT_SIGMA  # modes keep candidate 2; before the prediction:
+    app.panel.prediction.value = prediction_label(DEFAULT_PREDICTION)  # they refuse the set)
     app.panel.alpha.value = "0.05"
     app.panel.candidate.value = "1 (3.14)"
     app.panel.formulation.value = "QPS"
@@ -169,6 +170,8 @@ def test_the_prediction_dropdown_plans_against_the_set_and_says_what_it_slows_fo
     fresh: DemoApp,
 ) -> None:
     app = fresh
+    app.panel.prediction.value = prediction_label("point")
+    assert app.sim.options.prediction == "point"
     app.panel.prediction.value = prediction_label("set")
     assert app.sim.options.prediction == "set"
     app.advance(90)
@@ -181,10 +184,17 @@ def test_the_prediction_dropdown_plans_against_the_set_and_says_what_it_slows_fo
     s = app.status()
     assert s["prediction"] == "set"
     assert "every motion within the agents' bounds" in status_markdown(s)
-    # a point-only noise mode is refused with the set: one message, the panel shows what holds
+    # a point-only noise mode takes the point prediction with it, and says so
     app.panel.noise.value = noise_label("none")
-    assert app.sim.mode is None and app.panel.noise.value == noise_label(None)
+    assert app.sim.mode == "none" and app.sim.options.prediction == "point"
+    assert app.panel.prediction.value == prediction_label("point")
+    assert "prediction = point" in app.messages[-1]
+    app.panel.prediction.value = prediction_label("set")  # refused while that mode is on
+    assert app.sim.options.prediction == "point" and app.sim.mode == "none"
     assert app.messages[-1].startswith("**Error:**") and "prediction 'point'" in app.messages[-1]
+    assert app.panel.prediction.value == prediction_label("point")
+    app.panel.noise.value = noise_label(None)
+    app.panel.prediction.value = prediction_label("set")
     app.panel.noise.value = noise_label("kf")  # the filter's set is allowed
     assert app.sim.mode == "kf" and app.sim.options.prediction == "set"
     app.panel.noise.value = noise_label(None)

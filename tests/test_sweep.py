@@ -76,11 +76,17 @@ def test_ground_truth_si_matches_the_log() -> None:
 def test_run_one_reports_a_run_and_never_raises() -> None:
     """The row's numbers against the same run recomputed here: violating steps and max SI from
     the ground-truth SI (tested against the log above), RMS jerk from the logged accelerations."""
-    spec = {"scenario": "two_link_hrc", "handling": "kf", "sigma": 0.005, "seed": 1, "steps": 9}
+    spec = {"scenario": "two_link_hrc", "handling": "kf", "sigma": 0.005, "seed": 1, "steps": 9,
+            "prediction": "point"}  # fmt: skip
     row = run_one(spec)
     assert row["error"] is None and row["n_steps"] == 9 and row["candidate"] == 1
+    assert row["prediction"] == "point"
+    named_none = {**spec, "steps": 2, "prediction": None}  # kf on people: the set
+    assert run_one(named_none)["prediction"] == "set"
+    assert run_one({**named_none, "handling": "chance"})["prediction"] == "point"
     scenario = load_scenario("two_link_hrc")
-    sim = NoisySimulation(scenario, RunOptions(stop_at_goal=False), mode="kf", sigma=0.005, seed=1)
+    options = RunOptions(stop_at_goal=False, prediction="point")
+    sim = NoisySimulation(scenario, options, mode="kf", sigma=0.005, seed=1)
     sim.run(9)
     si = ground_truth_si(sim)
     S_a = sim.config.safety.S_a
@@ -112,7 +118,7 @@ def test_aggregate_statistics() -> None:
     assert row["max_jerk_mean"] == 20 and row["max_jerk_max"] == 30
     assert row["rms_jerk_mean"] == 10 and row["max_si_max"] == 1.5
     md = markdown_table([row])
-    assert md.count("\n") == 3 and "| 0.01 | kf | 3 | 1 |" in md
+    assert md.count("\n") == 3 and "| 0.01 | kf | – | 3 | 1 |" in md  # (no prediction given)
 
 
 def test_two_seed_sweep_on_a_local_cluster(tmp_path: Path, capsys) -> None:

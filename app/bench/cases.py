@@ -111,7 +111,7 @@ def run_case(
     capture: bool = False,
     progress: Callable[[str], None] | None = None,
     realtime: bool = False,
-    prediction: str = "point",
+    prediction: str | None = None,
 ) -> CaseResult:
     """Run one scenario with one formulation and measure it (see :mod:`app.bench`).
 

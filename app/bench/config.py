@@ -39,7 +39,7 @@ class BenchConfig:
         quick: label only (shown in the report).
         realtime: also run every QP/QPS case with the real-time deadline T_c·Δt per replan
             (``RunOptions(realtime=True)``, rows "QP rt" / "QPS rt").
-        prediction: ``RunOptions.prediction`` of every run ("set" or "point").
+        prediction: ``RunOptions.prediction`` of every run ("set", "point"; None: the default).
         repeats: runs of every QP/QPS case (without deadline); the table shows the run with
             the median mean replan time and lists every run's mean and p99 (the machine is
             shared: a run can be slowed as a whole, e.g. 1.5× at the same iteration counts).
@@ -55,7 +55,7 @@ class BenchConfig:
     quick: bool = False
     realtime: bool = True
     repeats: int = 3
-    prediction: str = "point"
+    prediction: str | None = None
 
     @classmethod
     def quick_mode(cls) -> BenchConfig:

@@ -16,6 +16,7 @@ from app.bench.tables import (
     targets,
 )
 from app.bench.timing import machine_line
+from planner.simulation import DEFAULT_PREDICTION
 
 
 def render_markdown(report: BenchReport) -> str:
@@ -28,6 +29,7 @@ def render_markdown(report: BenchReport) -> str:
         "",
         f"Machine: {machine_line(report.machine)}.",
         "",
+        f"Agent prediction: {cfg.prediction or DEFAULT_PREDICTION}. "
         f"QP/QPS runs: {cap} (or the scenario's max_steps). NLP runs: only the first "
         f"{cfg.nlp_replans} replans, or fewer once they took {cfg.nlp_budget_s:g} s "
         "(see *coverage*). Statistics leave out the first replan of each run (CVXPY "

@@ -18,8 +18,9 @@ DEFAULT_ALPHA = 0.05
 #: Largest σ accepted (m, or rad on a master's joints): 1e300 overflowed the safety index.
 #: The same as :data:`planner.scenario.MAX_SIGMA`.
 MAX_SIGMA = 1.0
-#: The agent prediction of a run that names none (:data:`planner.simulation.DEFAULT_PREDICTION`).
-DEFAULT_PREDICTION = "point"
+#: The agent prediction of a run that names none, wherever the sensing can take a set
+#: (:data:`planner.simulation.DEFAULT_PREDICTION`).
+DEFAULT_PREDICTION = "set"
 #: Largest ``sweep --seeds``: the runs are listed up front (99999999999999999999 filled 23 GB).
 MAX_SEEDS = 100_000
 
@@ -132,14 +133,14 @@ def scheduler_address(text: str) -> str:
     return text
 
 
-def add_prediction_argument(
-    p: argparse.ArgumentParser, default: str = DEFAULT_PREDICTION, note: str = ""
-) -> None:
-    """``--prediction set|point`` (``RunOptions.prediction``)."""
+def add_prediction_argument(p: argparse.ArgumentParser, note: str = "") -> None:
+    """``--prediction set|point`` (``RunOptions.prediction``; None when not given: the
+    simulation takes :data:`DEFAULT_PREDICTION` where the sensing can take a set)."""
     p.add_argument(
         "--prediction",
         choices=("set", "point"),
-        default=default,
+        default=None,
         help="plan against every agent motion within the scenario's declared bounds (set) or "
-        f"against one predicted motion, the dissertation's (point) (default {default}){note}",
+        f"against one predicted motion, the dissertation's (point) (default {DEFAULT_PREDICTION};"
+        f" point with the noise modes none, chance and kf_chance, and with noise on a robot){note}",
     )

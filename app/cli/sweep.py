@@ -23,7 +23,6 @@ from pathlib import Path
 
 from app.cli.argtypes import (
     DEFAULT_ALPHA,
-    DEFAULT_PREDICTION,
     MAX_SEEDS,
     NOISE_MODES,
     add_prediction_argument,
@@ -109,7 +108,7 @@ def sweep_command(args: argparse.Namespace) -> str:
         "--handling " + ",".join(args.handling),
         f"--formulation {args.formulation}",
     ]
-    if args.prediction != DEFAULT_PREDICTION:  # (a set sweep printed a point command)
+    if args.prediction is not None:  # (a set sweep printed a point command)
         parts.append(f"--prediction {args.prediction}")
     if args.candidate is not None:
         parts.append(f"--candidate {args.candidate}")

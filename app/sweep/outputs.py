@@ -90,7 +90,7 @@ def read_runs(path: Path) -> list[dict[str, Any]]:
     def conv(key: str, v: str) -> Any:
         if v == "":
             return None
-        if key in ("scenario", "handling", "error"):
+        if key in ("scenario", "handling", "prediction", "error"):
             return v
         if key == "reached_goal":
             return v == "True"

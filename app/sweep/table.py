@@ -28,6 +28,7 @@ from planner.noise import MODES as NOISE_MODES
 TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("sigma", "σ"),
     ("handling", "handling"),
+    ("prediction", "prediction"),
     ("runs", "runs"),
     ("runs_with_violation", "runs with violation"),
     ("violating_steps", "violating steps"),
@@ -65,6 +66,8 @@ def aggregate(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
             {
                 "sigma": sigma,
                 "handling": mode,
+                "prediction": "/".join(sorted({r["prediction"] for r in ok if r.get("prediction")}))
+                or None,
                 "runs": len(ok),
                 "errors": len(group) - len(ok),
                 "runs_with_violation": _nan_stat(
@@ -113,7 +116,7 @@ def markdown_table(table: list[dict[str, Any]]) -> str:
     """The sweep table as GitHub markdown."""
     cols = list(TABLE_COLUMNS)
     if any(r.get("errors") for r in table):
-        cols.insert(3, ("errors", "errors"))
+        cols.insert(cols.index(("runs", "runs")) + 1, ("errors", "errors"))
     lines = [
         "| " + " | ".join(h for _, h in cols) + " |",
         "| " + " | ".join("---" for _ in cols) + " |",

@@ -22,6 +22,7 @@ VIOLATION_TOL = 1e-3
 RUN_COLUMNS: tuple[str, ...] = (
     "scenario",
     "handling",
+    "prediction",
     "sigma",
     "seed",
     "candidate",
@@ -74,7 +75,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
             formulation=spec.get("formulation", "qps"),
             candidate=spec.get("candidate"),
             stop_at_goal=spec.get("steps") is None,
-            prediction=spec.get("prediction", "point"),
+            prediction=spec.get("prediction"),
         )
         sim = make_noisy_simulation(
             scenario,
@@ -92,6 +93,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         qdd = np.array([st.qdd for st in sim.log.steps])
         jerk = np.diff(qdd, axis=0) / scenario.dt if len(qdd) > 1 else np.zeros((0, 1))
         row.update(
+            prediction=sim.options.prediction,  # None in the spec: the mode's default
             candidate=sim.config.safety.candidate,
             n_steps=len(si),
             violating_steps=int(np.sum(si > s_a + VIOLATION_TOL)),
@@ -120,7 +122,7 @@ def make_specs(
     candidate: int | None = None,
     alpha: float = DEFAULT_ALPHA,
     steps: int | None = None,
-    prediction: str = "point",
+    prediction: str | None = None,
 ) -> list[dict[str, Any]]:
     """Every run of a sweep, seeds outermost (partial results stay balanced)."""
     return [

@@ -12,6 +12,7 @@ from app.web.session import load
 from app.web.status import sensor_text
 from app.web.view import DemoView
 from planner import RunOptions, list_scenarios
+from planner.noise import takes_set
 
 
 class DemoControls(DemoView):
@@ -85,12 +86,24 @@ class DemoControls(DemoView):
         with self.state_lock:
             sim = self.sim
             settings = {"mode": sim.mode, "sigma": sim.sigma, "alpha": sim.alpha, **changes}
+            # a mode that plans against one predicted motion takes the point prediction with it
+            # (as the chance modes take candidate 2); the prediction comes back if it is refused
+            before = sim.options
+            to_point = sim.prediction_kind == "set" and not takes_set(
+                settings["mode"], sim.scenario.agents.kind
+            )
             try:
+                if to_point:
+                    sim.set_options(dataclasses.replace(before, prediction="point"))
                 sim.set_noise(settings["mode"], settings["sigma"], settings["alpha"])
+            except ValueError:
+                sim.set_options(before)
+                raise
             finally:  # refused or not, the panel shows what is in effect
                 self.panel.show(self._panel_values())  # under the lock: never a stale value
             text = sensor_text(sim.noise, self.sigma_unit)
-        self.report(f"sensor: {text}: takes effect at the next replan")
+        note = " (it plans against one predicted motion: prediction = point)" if to_point else ""
+        self.report(f"sensor: {text}: takes effect at the next replan{note}")
 
     def set_noise_mode(self, mode: str | None) -> None:
         self._set_noise(mode=mode)

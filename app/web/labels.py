@@ -6,6 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from planner.simulation import DEFAULT_PREDICTION
+
 RUN_BUTTONS = ("Play", "Pause", "Step", "Reset")
 CANDIDATES = {"1 (3.14)": 1, "2 (3.16)": 2}
 FORMULATIONS = {"QPS": "qps", "QP": "qp"}  # NLP does not keep up in real time: offline only
@@ -64,7 +66,7 @@ class PanelValues:
     alpha: float = 0.05
     sigma_unit: str = "m"  # "rad" when the agent is a master robot (noise on its joints)
     loop: bool = False
-    prediction: str = "point"
+    prediction: str = DEFAULT_PREDICTION
 
 
 HEADING = (

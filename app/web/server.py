@@ -48,7 +48,8 @@ class DemoApp(DemoControls):
             :meth:`tick`, :meth:`advance` and :meth:`draw` themselves).
         verbose: let viser print its banner.
         loop: start the run again after the goal (the Loop checkbox).
-        prediction: ``RunOptions.prediction`` to start with ("point" or "set").
+        prediction: ``RunOptions.prediction`` to start with ("point" or "set"; None: the
+            simulation's default, the set).
     """
 
     def __init__(
@@ -60,7 +61,7 @@ class DemoApp(DemoControls):
         paced: bool = True,
         verbose: bool = False,
         loop: bool = False,
-        prediction: str = "point",
+        prediction: str | None = None,
     ) -> None:
         super().__init__(scenario, paced=paced, loop=loop, prediction=prediction)
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
@@ -147,7 +148,7 @@ def serve(
     host: str = "127.0.0.1",
     port: int = 8080,
     loop: bool = True,
-    prediction: str = "point",
+    prediction: str | None = None,
 ) -> None:
     """Run the demo until interrupted (``ellipsafe serve``); SIGTERM stops it cleanly too."""
 

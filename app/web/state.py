@@ -47,7 +47,7 @@ class DemoState:
     scene: SceneView
     plots: LivePlots
 
-    def __init__(self, scenario: str, *, paced: bool, loop: bool, prediction: str) -> None:
+    def __init__(self, scenario: str, *, paced: bool, loop: bool, prediction: str | None) -> None:
         self.state_lock = threading.RLock()
         self.view_lock = threading.RLock()
         self.paced = paced
@@ -99,7 +99,7 @@ class DemoState:
             alpha=self.sim.alpha,
             sigma_unit=self.sigma_unit,
             loop=self.loop,
-            prediction=self.sim.options.prediction,
+            prediction=self.sim.prediction_kind,
         )
 
     def _reset_counters(self) -> None:
