@@ -1,6 +1,6 @@
 """Every scenario × {QP, QPS} × {candidate 1, 2} headless, beside the dissertation's figures.
 
-    python scripts/scenario_matrix.py [--out runs/matrix] [--nlp]
+    python scripts/scenario_matrix.py [--out runs/matrix] [--nlp] [--prediction set|point]
 
 Writes ``matrix.md`` (and prints it): steps to goal, max SI (ground truth, as logged, and as
 recomputed independently from the logged states by the end-to-end tests' dense sampling of every
@@ -37,7 +37,7 @@ THESIS_NOTE = {
 }
 
 
-def _run(name: str, formulation: str, candidate: int, out: Path, prediction: str = "point") -> dict:
+def _run(name: str, formulation: str, candidate: int, out: Path, prediction: str) -> dict:
     folder = out / f"{name}_{formulation}_c{candidate}_{prediction}"
     code = cli(
         [
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--out", type=Path, default=Path("runs/matrix"))
     parser.add_argument("--nlp", action="store_true")
-    parser.add_argument("--prediction", choices=("point", "set"), default="point")
+    parser.add_argument("--prediction", choices=("point", "set"), default="set")
     args = parser.parse_args(argv)
     rows = [
         "| scenario | formulation | candidate | steps to goal (thesis) | max SI | max SI "
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
                 )
     text = "\n".join(rows) + "\n"
     if args.nlp:
-        nlp = _run("two_link_hrc", "nlp", 1, args.out)
+        nlp = _run("two_link_hrc", "nlp", 1, args.out, args.prediction)
         s = nlp["summary"]
         qp, qps = docs[("two_link_hrc", "qp", 1)], docs[("two_link_hrc", "qps", 1)]
         text += (
