@@ -160,6 +160,19 @@ def _choose(page: Any, label: str, option: str, done: Callable[[], Any], tries: 
                 raise
 
 
+def _settled(app: Any, cond: Callable[[], Any]) -> Callable[[], Any]:
+    """``cond`` read under the demo's state lock. A GUI callback changes the simulation under
+    that lock in several assignments (``set_noise``: the mode, then the estimator, then the
+    sensor); read without it, a loaded machine let the test see the new mode while the sensor
+    was still None."""
+
+    def check() -> Any:
+        with app.state_lock:
+            return cond()
+
+    return check
+
+
 @pytest.fixture
 def demo() -> Iterator[Any]:
     from app.web.server import DemoApp
@@ -189,14 +202,14 @@ def test_demo_in_a_real_browser(browser: Any, demo: Any, tmp_path: Path) -> None
 
     # a click on the candidate control changes the planner on the server
     assert app.sim.config.safety.candidate == 1
-    _choose(page, "SI candidate", "2 (3.16)", lambda: app.sim.config.safety.candidate == 2)
-    assert app.sim.options.candidate == 2
+    _choose(page, "SI candidate", "2 (3.16)", _settled(app, lambda: app.sim.options.candidate == 2))
+    assert app.sim.config.safety.candidate == 2
 
     # the Sensor folder's dropdown switches the noise handling on the server
     assert app.sim.mode is None
-    _choose(page, "Noise", "kf: Kalman filter (6.1)", lambda: app.sim.mode == "kf")
+    _choose(page, "Noise", "kf: Kalman filter (6.1)", _settled(app, lambda: app.sim.mode == "kf"))
     assert app.sim.sensor is not None and app.sim.sensor.sigma == 0.005
-    _choose(page, "Noise", "off (exact sensing)", lambda: app.sim.mode is None)
+    _choose(page, "Noise", "off (exact sensing)", _settled(app, lambda: app.sim.mode is None))
     assert app.sim.sensor is None
 
     # a second browser connecting mid-run sees the shared state
@@ -207,7 +220,12 @@ def test_demo_in_a_real_browser(browser: Any, demo: Any, tmp_path: Path) -> None
     # "Play" clicked in the page starts the shared run (paced to real time); a picture of it
     # paused at t ≈ 1.1 s (the left hand reaching out, the robot on its way)
     assert app.sim.t == 0.0
-    _click(page, page.get_by_role("button", name="Play", exact=True), lambda: app.playing, "Play")
+    _click(
+        page,
+        page.get_by_role("button", name="Play", exact=True),
+        _settled(app, lambda: app.playing),
+        "Play",
+    )
     wait(lambda: app.sim.t >= 1.1, 60, "1.1 s of simulated time")
     app.pause()
     wait(lambda: not scene_errors(page, app), 30, "the paused frame drawn")
@@ -239,7 +257,7 @@ def test_every_scenario_switch_draws_the_simulation(browser: Any, demo: Any) -> 
     walk = [*walk, *others, walk[-1]] if others else walk
     pairs = set()
     for prev, name in itertools.pairwise(walk):
-        _choose(page, "Scenario", name, lambda n=name: app.scenario.name == n)
+        _choose(page, "Scenario", name, _settled(app, lambda n=name: app.scenario.name == n))
         app.advance(30)  # the robot and the agents away from their start poses
         assert app.sim.log.steps[-1].q.any()
         errors: list[str] = []
