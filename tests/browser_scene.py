@@ -40,6 +40,11 @@ FLAT = 0.004  # app.scene.FLAT: a planar ellipsoid's third radius
 
 _FIND_VIEWER = """
 () => {
+  if (!window.__ellipsafeFrames) {  // the page's animation frames so far (see wait_drawn)
+    window.__ellipsafeFrames = 1;
+    const count = () => { window.__ellipsafeFrames++; requestAnimationFrame(count); };
+    requestAnimationFrame(count);
+  }
   if (window.__ellipsafeViewer) return true;
   const canvas = document.querySelector('canvas');
   if (!canvas) return false;
@@ -99,6 +104,40 @@ def wait(cond: Callable[[], Any], timeout: float, what: str, every: float = 0.05
             return last
         time.sleep(every)
     raise AssertionError(f"timed out after {timeout:g} s waiting for {what} (last: {last!r})")
+
+
+def page_frames(page: Any) -> int:
+    """Animation frames the page has run since :func:`find_viewer` (viser handles its queued
+    messages and applies node poses once a frame)."""
+    return int(page.evaluate("() => window.__ellipsafeFrames || 0"))
+
+
+def wait_drawn(
+    page: Any,
+    cond: Callable[[], Any],
+    what: str,
+    seconds: float = 30.0,
+    frames: int = 40,
+    cap: float = 600.0,
+) -> Any:
+    """Poll ``cond`` (a check of the drawn scene) until it holds. It fails only once both
+    ``seconds`` of wall-clock time and ``frames`` of the page's animation frames have passed
+    (or after ``cap`` s): viser applies what it received once a frame, and a software-rendered
+    page beside two CPU hogs at load 9 drew 0.5 frames a second, so 30 s alone was 15 frames
+    and a scenario switch with two arms' meshes was still being drawn (it matched later)."""
+    start, f0 = time.monotonic(), page_frames(page)
+    last: Any = None
+    while True:
+        last = cond()
+        if last:
+            return last
+        waited, ran = time.monotonic() - start, page_frames(page) - f0
+        if (waited >= seconds and ran >= frames) or waited >= cap:
+            raise AssertionError(
+                f"timed out after {waited:.0f} s and {ran} page frames waiting for {what}"
+                f" (last: {last!r})"
+            )
+        time.sleep(0.05)
 
 
 def find_viewer(page: Any, timeout: float = 30.0) -> None:

@@ -41,9 +41,11 @@ from tests.browser_scene import (
     drawn_poses,
     find_viewer,
     hierholzer_walk,
+    page_frames,
     scene_errors,
     top_level_nodes,
     wait,
+    wait_drawn,
 )
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
@@ -147,17 +149,26 @@ def _click(page: Any, locator: Any, done: Callable[[], Any], what: str, tries: i
 
 
 def _choose(page: Any, label: str, option: str, done: Callable[[], Any], tries: int = 4) -> None:
-    """Pick ``option`` of the dropdown ``label`` until ``done()`` holds."""
+    """Pick ``option`` of the dropdown ``label`` until ``done()`` holds.
+
+    A pick is repeated only when the page did not take it (its field does not show the option);
+    once it shows it, the server's callback is waited for (a scenario load beside two CPU hogs
+    took longer than the 15 s after which the pick used to be repeated). Each try starts when the
+    page runs again (a page busy drawing two arms' meshes let a 25 s bounding-box read time out).
+    """
+    field = page.get_by_label(label, exact=True)
     for k in range(tries):
         try:
-            _press(page, page.get_by_label(label, exact=True))
+            page_frames(page)  # returns once the page's main thread answers (no timeout)
+            _press(page, field)
             _press(page, page.get_by_role("option", name=option, exact=True))
-            wait(done, 15.0, f"{label} = {option}")
-            return
+            wait(lambda: done() or field.input_value() == option, 15.0, f"{option} in the page")
+            break
         except Exception:
             page.keyboard.press("Escape")
             if k == tries - 1:
                 raise
+    wait(done, 300.0, f"the server's {label} = {option}")  # a hang guard, not a pace
 
 
 def _settled(app: Any, cond: Callable[[], Any]) -> Callable[[], Any]:
@@ -198,7 +209,7 @@ def test_demo_in_a_real_browser(browser: Any, demo: Any, tmp_path: Path) -> None
     for node in ("robot", "ellipsoids", "agents", "handles", "plan", "trace", "markers/goal"):
         assert f"{root}/{node}" in names, node
     assert sum(n.startswith(f"{root}/robot/") for n in names) >= app.sim.robot.n  # URDF frames
-    wait(lambda: not scene_errors(page, app), 30, "the start drawn")
+    wait_drawn(page, lambda: not scene_errors(page, app), "the start drawn")
 
     # a click on the candidate control changes the planner on the server
     assert app.sim.config.safety.candidate == 1
@@ -228,7 +239,7 @@ def test_demo_in_a_real_browser(browser: Any, demo: Any, tmp_path: Path) -> None
     )
     wait(lambda: app.sim.t >= 1.1, 60, "1.1 s of simulated time")
     app.pause()
-    wait(lambda: not scene_errors(page, app), 30, "the paused frame drawn")
+    wait_drawn(page, lambda: not scene_errors(page, app), "the paused frame drawn")
     _close_notifications(page)
     page.mouse.move(700, 880)  # no hover highlights in the picture
     shot = _picture(tmp_path, "screenshot.png")
@@ -267,7 +278,7 @@ def test_every_scenario_switch_draws_the_simulation(browser: Any, demo: Any) -> 
             return not errors
 
         try:
-            wait(drawn, 30, f"{prev} → {name} drawn")
+            wait_drawn(page, drawn, f"{prev} → {name} drawn")
         except AssertionError:
             raise AssertionError(f"{prev} → {name}: {errors[:8]}") from None
         pairs.add((prev, name))
@@ -304,7 +315,7 @@ def test_the_run_loops_within_5_s_of_the_goal(browser: Any) -> None:
         with app.state_lock:
             start = np.asarray(app.scenario.q_start)
             assert np.abs(app.sim.z[: len(start)] - start).max() < 0.2  # back near the start
-        wait(lambda: not scene_errors(page, app), 30, "the restarted run drawn")
+        wait_drawn(page, lambda: not scene_errors(page, app), "the restarted run drawn")
         expect(page.get_by_text("loop 2", exact=False).first).to_be_visible()
     finally:
         app.stop()
