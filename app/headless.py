@@ -14,7 +14,7 @@ from tqdm import tqdm
 from app.output import writable_folder
 from app.report import log_document, write_run
 from planner import RunOptions, Scenario, Simulation, load_scenario, summarize
-from planner.noise import CHANCE_MODES, DEFAULT_ALPHA, make_noisy_simulation
+from planner.agents.noise import CHANCE_MODES, DEFAULT_ALPHA, make_noisy_simulation
 
 
 def noise_settings(args: argparse.Namespace, scenario: Scenario) -> dict[str, Any] | None:

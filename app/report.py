@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from app.output import write_json
-from planner.scenario import Scenario
+from planner.scenario.loader import Scenario
 from planner.simulation import RunLog, Simulation, summarize
 
 

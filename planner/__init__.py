@@ -11,46 +11,46 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from planner.agents import AgentPrediction, JointSpaceEstimator, TaskSpaceEstimator
-    from planner.decision import DecisionMaker, Goal, PlannerConfig, ReplanResult
+    from planner.agents.estimators import AgentPrediction, JointSpaceEstimator, TaskSpaceEstimator
+    from planner.agents.prediction_set import MotionBounds
+    from planner.agents.world import AgentModel, AgentSnapshot, ellipsoid_matrices, rotation_2d
     from planner.exceptions import EllipsafeError, SpecError
-    from planner.prediction_set import MotionBounds
-    from planner.qp import QPWeights
-    from planner.robot import Robot, load_robot
-    from planner.safety import SafetyParams, SafetyTerms, evaluate
-    from planner.scenario import Scenario, list_scenarios, load_scenario
+    from planner.model.robot import Robot, load_robot
+    from planner.optimization.decision import DecisionMaker, Goal, PlannerConfig, ReplanResult
+    from planner.optimization.problem import QPWeights
+    from planner.safety.index import SafetyParams, SafetyTerms, evaluate
+    from planner.scenario.loader import Scenario, list_scenarios, load_scenario
     from planner.simulation import RunLog, RunOptions, Simulation, summarize
-    from planner.world import AgentModel, AgentSnapshot, ellipsoid_matrices, rotation_2d
 
 #: public name -> the module that defines it (the same names as ``__all__``)
 _WHERE = {
-    "AgentPrediction": "planner.agents",
-    "JointSpaceEstimator": "planner.agents",
-    "TaskSpaceEstimator": "planner.agents",
-    "DecisionMaker": "planner.decision",
-    "Goal": "planner.decision",
-    "PlannerConfig": "planner.decision",
-    "ReplanResult": "planner.decision",
+    "AgentPrediction": "planner.agents.estimators",
+    "JointSpaceEstimator": "planner.agents.estimators",
+    "TaskSpaceEstimator": "planner.agents.estimators",
+    "DecisionMaker": "planner.optimization.decision",
+    "Goal": "planner.optimization.decision",
+    "PlannerConfig": "planner.optimization.decision",
+    "ReplanResult": "planner.optimization.decision",
     "EllipsafeError": "planner.exceptions",
     "SpecError": "planner.exceptions",
-    "MotionBounds": "planner.prediction_set",
-    "QPWeights": "planner.qp",
-    "Robot": "planner.robot",
-    "load_robot": "planner.robot",
-    "SafetyParams": "planner.safety",
-    "SafetyTerms": "planner.safety",
-    "evaluate": "planner.safety",
-    "Scenario": "planner.scenario",
-    "list_scenarios": "planner.scenario",
-    "load_scenario": "planner.scenario",
+    "MotionBounds": "planner.agents.prediction_set",
+    "QPWeights": "planner.optimization.problem",
+    "Robot": "planner.model.robot",
+    "load_robot": "planner.model.robot",
+    "SafetyParams": "planner.safety.index",
+    "SafetyTerms": "planner.safety.index",
+    "evaluate": "planner.safety.index",
+    "Scenario": "planner.scenario.loader",
+    "list_scenarios": "planner.scenario.loader",
+    "load_scenario": "planner.scenario.loader",
     "RunLog": "planner.simulation",
     "RunOptions": "planner.simulation",
     "Simulation": "planner.simulation",
     "summarize": "planner.simulation",
-    "AgentModel": "planner.world",
-    "AgentSnapshot": "planner.world",
-    "ellipsoid_matrices": "planner.world",
-    "rotation_2d": "planner.world",
+    "AgentModel": "planner.agents.world",
+    "AgentSnapshot": "planner.agents.world",
+    "ellipsoid_matrices": "planner.agents.world",
+    "rotation_2d": "planner.agents.world",
 }
 
 __all__ = [

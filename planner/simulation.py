@@ -16,16 +16,16 @@ from typing import Any
 
 import numpy as np
 
-from planner.agents import AgentPrediction, JointSpaceEstimator, TaskSpaceEstimator
-from planner.bounds_check import BoundsMonitor
-from planner.decision import DecisionMaker, Goal, PlannerConfig, ReplanResult, rollout
+from planner.agents.bounds_check import BoundsMonitor
+from planner.agents.estimators import AgentPrediction, JointSpaceEstimator, TaskSpaceEstimator
+from planner.agents.prediction_set import JointSpaceSetEstimator, TaskSpaceSetEstimator, inside_set
+from planner.agents.world import as_master
 from planner.exceptions import SpecError
-from planner.ik import solve_ik
-from planner.prediction_set import JointSpaceSetEstimator, TaskSpaceSetEstimator, inside_set
-from planner.qp import QPWeights
-from planner.safety import SafetyParams, evaluate
-from planner.scenario import Scenario
-from planner.world import as_master
+from planner.model.ik import solve_ik
+from planner.optimization.decision import DecisionMaker, Goal, PlannerConfig, ReplanResult, rollout
+from planner.optimization.problem import QPWeights
+from planner.safety.index import SafetyParams, evaluate
+from planner.scenario.loader import Scenario
 
 PREDICTIONS = ("set", "point")
 #: The agent prediction of a run that names none (RunOptions, the CLI, the browser).
@@ -84,17 +84,18 @@ class RunOptions:
     S_a: float | None = None
     k_msi: float | None = None
     stop_at_goal: bool = True
-    # Agent prediction (planner.agents.extrapolate): "cv" is the dissertation's constant
+    # Agent prediction (planner.agents.estimators.extrapolate): "cv" is the dissertation's constant
     # velocity (4.1)/(4.4); "cv2" constant velocity from a lag-free difference; "ca" constant
     # acceleration from the last three measurements (the default with exact sensing).
     estimator: str = "ca"
-    # Real time: every replan ends within T_c·Δt (planner.decision.PlannerConfig.deadline_s),
-    # as in the browser demo. Off for deterministic headless runs.
+    # Real time: every replan ends within T_c·Δt
+    # (planner.optimization.decision.PlannerConfig.deadline_s), as in the browser demo. Off for
+    # deterministic headless runs.
     realtime: bool = False
     # Control steps past the horizon the soft look-ahead rows check (None: the scenario's
     # params.lookahead_steps; 0: the dissertation's horizon only).
     lookahead: int | None = None
-    # Agent prediction the plans are verified against: "set" (planner.prediction_set: every
+    # Agent prediction the plans are verified against: "set" (planner.agents.prediction_set: every
     # motion within the scenario's declared agent bounds) or "point" (one predicted motion,
     # the dissertation's section 4.2). DEFAULT_PREDICTION: docs/prediction_set.md.
     prediction: str = DEFAULT_PREDICTION
@@ -177,7 +178,7 @@ def make_decision_maker(scenario: Scenario, config: PlannerConfig) -> Any:
     """The decision-making block for the chosen formulation."""
     goal = Goal(scenario.goal_pos, scenario.goal_normal, scenario.goal_sliding, scenario.q_goal)
     if config.formulation == "nlp":
-        from planner.nlp import NLPDecisionMaker
+        from planner.optimization.nlp import NLPDecisionMaker
 
         return NLPDecisionMaker(scenario.robot, config, goal, scenario.agents.n_agents)
     return DecisionMaker(scenario.robot, config, goal, scenario.agents.n_agents)
@@ -340,7 +341,7 @@ class Simulation:
         )
 
     def _emergency(self, exc: Exception) -> ReplanResult:
-        from planner.decision import brake_inputs
+        from planner.optimization.decision import brake_inputs
 
         n = self.robot.n
         u = brake_inputs(self.z[n:], self.robot.acc_limit, self.config.dt, self.config.N)

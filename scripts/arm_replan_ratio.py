@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.scenario import load_scenario
+from planner.scenario.loader import load_scenario
 from planner.simulation import RunOptions, Simulation, summarize
 
 TARGET = 1.5

@@ -14,7 +14,7 @@ import timeit
 
 import numpy as np
 
-from planner.robot import load_robot
+from planner.model.robot import load_robot
 
 TARGET_US = 100.0
 

@@ -16,8 +16,8 @@ import timeit
 
 import numpy as np
 
-from planner.robot import Robot, load_robot
-from planner.safety import SafetyParams, evaluate, numerical_gradients
+from planner.model.robot import Robot, load_robot
+from planner.safety.index import SafetyParams, evaluate, numerical_gradients
 
 TARGET_MS = 1.0
 

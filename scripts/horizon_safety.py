@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 
 from app.scaling import with_horizon
-from planner.scenario import load_scenario
+from planner.scenario.loader import load_scenario
 from planner.simulation import PREDICTIONS, RunOptions, Simulation, summarize
 
 

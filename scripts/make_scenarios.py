@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
-from planner.ik import solve_ik
-from planner.paths import SCENARIOS_DIR
-from planner.robot import Robot, load_robot
-from planner.scenario import Scenario, load_scenario
-from planner.world import SKELETON_DOFS, Skeleton, base_rotation
+from planner.agents.world import SKELETON_DOFS, Skeleton, base_rotation
+from planner.model.ik import solve_ik
+from planner.model.robot import Robot, load_robot
+from planner.scenario.loader import Scenario, load_scenario
+from planner.scenario.paths import SCENARIOS_DIR
 
 # --------------------------------------------------------------------------------------------
 # A tiny TOML writer (the standard library only reads TOML)
@@ -74,10 +74,10 @@ def header(name: str, description: str, robot: str, Tc: int, N: int, max_steps: 
     )
 
 
-# Soft look-ahead rows (planner.decision.DecisionMaker._lookahead_rows), in control steps past the
-# horizon. Only two_link_rrc uses them: its slave (joints at most 1.2 / 1.28 rad/s) cannot get out
-# of the way of the master (0.33 m/s) once a 0.16 s plan has led it into the master's sweep, and
-# with candidate 2 it was trapped (QP, max SI 2.37). Measured on the other scenarios (QP,
+# Soft look-ahead rows (planner.optimization.decision.DecisionMaker._lookahead_rows), in control
+# steps past the horizon. Only two_link_rrc uses them: its slave (joints at most 1.2 / 1.28 rad/s)
+# cannot get out of the way of the master (0.33 m/s) once a 0.16 s plan has led it into the master's
+# sweep, and with candidate 2 it was trapped (QP, max SI 2.37). Measured on the other scenarios (QP,
 # candidate 1, lookahead = N): itri_rrc reached its goal sooner (494 instead of 584 steps) but
 # with jerk up to 3578 rad/s³ instead of 783 and 3 fallbacks; itri_hrc came to SI 1.0094 on the
 # ground truth (the 0.12 s extrapolation of a human past the horizon is not a prediction).
@@ -196,7 +196,7 @@ def two_link_hrc() -> str:
 
 
 #: Joint speed (rad/s) and acceleration (rad/s^2) bounds a master robot declares to the slave's
-#: prediction set (planner.prediction_set): its program never exceeds them. The spec's limits
+#: prediction set (planner.agents.prediction_set): its program never exceeds them. The spec's limits
 #: (itri_7dof: up to 60 rad/s^2) would leave the slave no plan near the master; the scripted
 #: routes stay below 1.5 rad/s and 10 rad/s^2 (measured at every control step).
 MASTER_PROGRAM_LIMITS = (1.5, 10.0)

@@ -17,7 +17,7 @@ import statistics
 
 import numpy as np
 
-from planner.scenario import load_scenario
+from planner.scenario.loader import load_scenario
 from planner.simulation import RunOptions, Simulation
 
 SCENARIOS = ("two_link_hrc", "two_link_rrc", "itri_hrc", "itri_rrc")

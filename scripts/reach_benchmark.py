@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.scenario import Scenario, load_scenario
+from planner.scenario.loader import Scenario, load_scenario
 from planner.simulation import RunOptions, Simulation, summarize
 
 SEED = 20141
@@ -72,7 +72,7 @@ class FarAway:
 
 def _clear_of_worker(scn: Scenario, q: np.ndarray) -> bool:
     """d² ≥ 1 for every link / worker ellipsoid pair, at t = 0 and after the worker's motion."""
-    from planner.geometry import ellipsoid_distance_sq
+    from planner.safety.geometry import ellipsoid_distance_sq
 
     state = scn.robot.link_state(q, np.zeros_like(q))
     end = int(np.ceil(float(scn.agents.duration) / scn.dt)) + 1  # type: ignore[attr-defined]
@@ -127,7 +127,7 @@ def scenario_for(scn: Scenario, qs: np.ndarray, qg: np.ndarray, worker: bool) ->
 def violation_details(sim: Simulation, log: Any, S_a: float) -> dict[str, Any] | None:
     """Where a run exceeds S_a + 1e-3 on ground truth: first, last and worst step, the worst
     link / agent-ellipsoid pair at the worst step (its d²), and the governing replans' status."""
-    from planner.safety import evaluate
+    from planner.safety.index import evaluate
     from planner.simulation import VIOLATION_TOL
 
     bad = [k for k, st in enumerate(log.steps) if st.si > S_a + VIOLATION_TOL]

@@ -4,8 +4,8 @@
 
 Writes ``matrix.md`` (and prints it): steps to goal, max SI (ground truth, as logged, and as
 recomputed independently from the logged states by the end-to-end tests' dense sampling of every
-agent surface, ``tests.test_scenarios_e2e.recomputed_si``), max |jerk|, fallbacks, median replan
-time; with ``--nlp`` also NLP on two_link_hrc and the largest
+agent surface, ``tests.integration.test_scenarios_e2e.recomputed_si``), max |jerk|, fallbacks,
+median replan time; with ``--nlp`` also NLP on two_link_hrc and the largest
 end-effector path deviation between NLP, QP and QPS (candidate 1).
 """
 
@@ -22,7 +22,7 @@ from app.cli.main import main as cli
 
 # the independent recomputation of the SI lives with the end-to-end tests (not installed)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.test_scenarios_e2e import recomputed_si
+from tests.integration.test_scenarios_e2e import recomputed_si
 
 SCENARIOS = ["two_link_hrc", "two_link_rrc", "itri_hrc", "itri_rrc"]
 # Tables 5.2 and 5.4 (candidate 1): iterations to goal per formulation.

@@ -11,11 +11,11 @@ declared motion bounds, run headless with the prediction set and with the point 
 
 Every moving segment is a minimum-jerk keyframe segment (people) or a master route leg. A
 segment's shortest duration allowed by the declared bounds is measured on the material points
-the ground-truth check uses (planner.bounds_check), and each segment gets that duration divided
-by a speed factor u ∈ (0, 1] (u = 0.97: at the bounds). The whole motion is then checked with
-planner.bounds_check.BoundsMonitor step by step; a variant that breaks its bounds is repaired by
-slowing its moving segments (counted), and discarded if that does not help or if the scenario
-does not load (e.g. a master route through its joint limits; counted).
+the ground-truth check uses (planner.agents.bounds_check), and each segment gets that duration
+divided by a speed factor u ∈ (0, 1] (u = 0.97: at the bounds). The whole motion is then checked
+with planner.agents.bounds_check.BoundsMonitor step by step; a variant that breaks its bounds is
+repaired by slowing its moving segments (counted), and discarded if that does not help or if the
+scenario does not load (e.g. a master route through its joint limits; counted).
 
 "Goal free at the end": after the last keyframe (the agents at rest for good), the robot resting
 at the scenario's goal configuration q_goal has ground-truth SI ≤ S_a against the final agents.
@@ -50,14 +50,14 @@ from typing import Any  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
 
-from planner.bounds_check import BOUNDS_RTOL, BoundsMonitor, material_points  # noqa: E402
+from planner.agents.bounds_check import BOUNDS_RTOL, BoundsMonitor, material_points  # noqa: E402
+from planner.agents.world import HumanAgents, Keyframes  # noqa: E402
 from planner.exceptions import SpecError  # noqa: E402
-from planner.paths import SCENARIOS_DIR  # noqa: E402
-from planner.safety import evaluate  # noqa: E402
-from planner.scenario import Scenario, load_scenario  # noqa: E402
+from planner.safety.index import evaluate  # noqa: E402
+from planner.scenario.loader import Scenario, load_scenario  # noqa: E402
+from planner.scenario.paths import SCENARIOS_DIR  # noqa: E402
+from planner.scenario.tomlio import read_toml  # noqa: E402
 from planner.simulation import RunOptions, Simulation, planner_config, summarize  # noqa: E402
-from planner.tomlio import read_toml  # noqa: E402
-from planner.world import HumanAgents, Keyframes  # noqa: E402
 
 FAMILIES = ("two_link_hrc", "itri_hrc", "two_link_rrc")
 #: Share of the variants per family (two_link_hrc, itri_hrc, two_link_rrc).
@@ -353,7 +353,7 @@ def itri_hrc_variant(rng: np.random.Generator, kind: str) -> tuple[dict, dict]:
     skeleton = motion.skeleton  # type: ignore[union-attr]
     kf = doc["agents"]["keyframes"]
     dofs = [k for k in kf if k != "time"]
-    from planner.world import SKELETON_DOFS
+    from planner.agents.world import SKELETON_DOFS
 
     table = np.array([kf.get(d, [0.0] * len(kf["time"])) for d in SKELETON_DOFS]).T
     rest, reach = table[0], table[2]  # shipped: rest, reach (held), rest
@@ -458,7 +458,7 @@ def _stretch(times: np.ndarray, values: np.ndarray, factor: float) -> np.ndarray
 
 
 def _points(centers: np.ndarray, rot: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """planner.bounds_check.material_points over a batch of times, (T, N_o, D, m)."""
+    """planner.agents.bounds_check.material_points over a batch of times, (T, N_o, D, m)."""
     T, n_o, m = centers.shape
     r = np.broadcast_to(radii, (T, n_o, m)).reshape(-1, m)
     pts = material_points(centers.reshape(-1, m), rot.reshape(-1, m, m), r)
@@ -466,7 +466,7 @@ def _points(centers: np.ndarray, rot: np.ndarray, radii: np.ndarray) -> np.ndarr
 
 
 def bounds_ok(scenario: Scenario, n_steps: int) -> bool:
-    """The check of planner.bounds_check.BoundsMonitor at every step 1..n_steps, vectorised
+    """The check of planner.agents.bounds_check.BoundsMonitor at every step 1..n_steps, vectorised
     over the steps (the monitor itself takes ~10 ms a step on ITRI's skeleton): material points
     (people) or joints (a master robot), speed over each step ≤ v_max and second difference
     ≤ a_max, with the monitor's tolerances. :func:`bounds_ok_monitor` is the monitor itself."""

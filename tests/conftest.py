@@ -1,8 +1,8 @@
 """Shared fixtures.
 
 ``fresh_install``: ``pip install .`` (non-editable) into a fresh virtual environment, once per
-session, for tests/test_install.py and tests/test_examples.py. The sources are copied to a
-temporary folder (the build writes ``build/`` and ``*.egg-info`` there, not into the checkout)
+session, for tests/system/test_install.py and tests/system/test_examples.py. The sources are copied
+to a temporary folder (the build writes ``build/`` and ``*.egg-info`` there, not into the checkout)
 and installed with ``--no-deps --no-index --no-build-isolation``: the build backend (setuptools
 >= 77, from the ``test`` extra) and the dependencies come from the environment running the tests,
 the latter through a ``.pth`` file in the fresh environment. The fresh environment's own

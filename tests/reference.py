@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.robot import LinkState, Robot
+from planner.model.robot import LinkState, Robot
 
 
 def momentum_gradient(

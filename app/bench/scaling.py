@@ -38,9 +38,9 @@ import numpy as np
 from app.bench.config import MAX_AGENTS, ScalingConfig
 from app.bench.timing import SolverTimer, machine_info
 from planner import RunOptions, Simulation, load_scenario
+from planner.agents.world import FreeEllipsoids, HumanAgents, Keyframes
 from planner.exceptions import EllipsafeError
-from planner.scenario import N_RANGE
-from planner.world import FreeEllipsoids, HumanAgents, Keyframes
+from planner.scenario.loader import N_RANGE
 
 # Moving spheres (agent series): centres in a box beside the ITRI arm, on the worker's side,
 # keyframed through SPHERE_WAYPOINTS random points (minimum-jerk segments, at rest at each).

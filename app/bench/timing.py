@@ -15,12 +15,13 @@ import numpy as np
 import osqp
 import scipy
 
-from planner.qp import CompiledOSQP
+from planner.optimization.problem import CompiledOSQP
 
 
 class SolverTimer:
     """Times every bare solver call while active: ``osqp.OSQP.solve`` and the Clarabel backup
-    (:meth:`planner.qp.CompiledOSQP._clarabel`), class-level patches restored on exit.
+    (:meth:`planner.optimization.problem.CompiledOSQP._clarabel`), class-level patches restored on
+    exit.
 
     ``total`` is the accumulated wall-clock time of those calls and ``calls`` the number of OSQP
     solves; OSQP's own iteration counts are kept in ``iterations``, the Clarabel solves counted in

@@ -3,7 +3,7 @@
 Each type is an argparse ``type=`` callable: it returns the parsed value or raises
 :class:`argparse.ArgumentTypeError` with one line naming what is wrong. Building the parser
 imports nothing heavy: the constants below are kept literal (not imported from the planner) and
-tests check that they agree with :mod:`planner.noise` and :mod:`planner.scenario`.
+tests check that they agree with :mod:`planner.agents.noise` and :mod:`planner.scenario.loader`.
 """
 
 from __future__ import annotations
@@ -11,12 +11,12 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable
 
-#: The noise-handling modes (the same as :data:`planner.noise.MODES`).
+#: The noise-handling modes (the same as :data:`planner.agents.noise.MODES`).
 NOISE_MODES: tuple[str, ...] = ("none", "kf", "chance", "kf_chance")
-#: The chance-constraint risk α of (6.5) (the same as :data:`planner.noise.DEFAULT_ALPHA`).
+#: The chance-constraint risk α of (6.5) (the same as :data:`planner.agents.noise.DEFAULT_ALPHA`).
 DEFAULT_ALPHA = 0.05
 #: Largest σ accepted (m, or rad on a master's joints): 1e300 overflowed the safety index.
-#: The same as :data:`planner.scenario.MAX_SIGMA`.
+#: The same as :data:`planner.scenario.loader.MAX_SIGMA`.
 MAX_SIGMA = 1.0
 #: The agent prediction of a run that names none (:data:`planner.simulation.DEFAULT_PREDICTION`).
 DEFAULT_PREDICTION = "point"

@@ -1,8 +1,8 @@
 """``ellipsafe fit-robot URDF --out robots/NAME.toml``: a robot spec with fitted ellipsoids.
 
-The numerics are in :mod:`planner.fit`; this module reads the arguments, writes the spec, loads it
-back as the planner would (so a spec that cannot be used is never left looking valid) and prints
-one line per ellipsoid coordinate.
+The numerics are in :mod:`planner.model.fit`; this module reads the arguments, writes the spec,
+loads it back as the planner would (so a spec that cannot be used is never left looking valid) and
+prints one line per ellipsoid coordinate.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from planner import urdf_packages
 from planner.exceptions import EllipsafeError, SpecError
+from planner.model import urdf_packages
 
 #: default acceleration limit per joint: this many times its URDF velocity limit (1/s)
 ACC_PER_VELOCITY = 10.0
@@ -106,8 +106,8 @@ def _urdf_reference(urdf: str, out: Path) -> str:
 def cmd_fit_robot(args: argparse.Namespace) -> int:
     """Fit the URDF's links, write the spec (checked by loading it) and print the fit."""
     # yourdfpy, trimesh and SciPy's hull (~1 s) only when a robot is fitted
-    from planner.fit import ACC_RULE_DOC, default_ee_link, fit_robot, spec_toml
-    from planner.robot import load_robot
+    from planner.model.fit import ACC_RULE_DOC, default_ee_link, fit_robot, spec_toml
+    from planner.model.robot import load_robot
 
     out = Path(args.out)
     if out.suffix != ".toml":

@@ -11,7 +11,7 @@ from app.sweep.outputs import write_outputs
 from app.sweep.table import markdown_table
 from app.sweep.worker import make_specs
 from planner import Scenario
-from planner.paths import SCENARIOS_DIR
+from planner.scenario.paths import SCENARIOS_DIR
 
 
 def run_campaign(args: argparse.Namespace, scenario: Scenario, out: Path, *, command: str) -> int:

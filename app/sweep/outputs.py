@@ -16,7 +16,7 @@ import numpy as np
 
 from app.sweep.table import TABLE_COLUMNS, aggregate, markdown_table
 from app.sweep.worker import RUN_COLUMNS
-from planner.noise import MODES as NOISE_MODES
+from planner.agents.noise import MODES as NOISE_MODES
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]], columns: Sequence[str]) -> None:

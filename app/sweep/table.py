@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.noise import MODES as NOISE_MODES
+from planner.agents.noise import MODES as NOISE_MODES
 
 #: Columns of ``sweep.csv`` / ``sweep.md`` (key, markdown header).
 TABLE_COLUMNS: tuple[tuple[str, str], ...] = (

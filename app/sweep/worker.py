@@ -1,6 +1,6 @@
 """One Monte-Carlo run of ``ellipsafe sweep`` and the list of runs of a sweep.
 
-Every run is one :func:`planner.noise.make_noisy_simulation` of the scenario; the same seed
+Every run is one :func:`planner.agents.noise.make_noisy_simulation` of the scenario; the same seed
 gives every handling the same measurements. :func:`run_one` is at the top level of this module
 so that Dask pickles it by reference.
 """
@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from planner import RunOptions, Scenario, Simulation, evaluate, load_scenario, summarize
-from planner.noise import DEFAULT_ALPHA, make_noisy_simulation
+from planner.agents.noise import DEFAULT_ALPHA, make_noisy_simulation
 
 VIOLATION_TOL = 1e-3
 

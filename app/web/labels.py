@@ -12,7 +12,7 @@ FORMULATIONS = {"QPS": "qps", "QP": "qp"}  # NLP does not keep up in real time: 
 S_A_RANGE = (0.1, 10.0)
 K_MSI_RANGE = (0.1, 500.0)  # SafetyParams needs k_msi > 0
 SPEED_RANGE = (0.1, 2.0)
-#: Noise handling in the browser: exact sensing, or a mode of planner.noise.MODES.
+#: Noise handling in the browser: exact sensing, or a mode of planner.agents.noise.MODES.
 NOISE_MODES = {
     "off (exact sensing)": None,
     "none: raw estimate (4.1)": "none",

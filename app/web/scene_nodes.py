@@ -13,7 +13,7 @@ import yourdfpy
 from viser.extras import ViserUrdf
 
 from app.web.shapes import contour_rings, ellipse_loop, level_color, lift, node_name, wxyz
-from planner.urdf_packages import filename_handler
+from planner.model.urdf_packages import filename_handler
 
 FLAT = 0.004  # m: third radius of a planar ellipsoid
 ELL_COLOR = (40, 170, 60)  # unit ellipsoid r_e² = 1 (green in Fig. 3.2)

@@ -10,8 +10,8 @@ import numpy as np
 
 from app.web.labels import DEFAULT_SIGMA, SIGMA_RANGE
 from planner import RunOptions, Scenario, Simulation, evaluate, load_scenario
-from planner.interaction import InteractiveAgents
-from planner.noise import NoisySimulation
+from planner.agents.interaction import InteractiveAgents
+from planner.agents.noise import NoisySimulation
 
 
 def drag_bounds(scenario: Scenario, group_indices: Any) -> tuple[float, float]:

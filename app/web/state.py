@@ -26,8 +26,8 @@ from app.web.scene import SceneView
 from app.web.scene_nodes import TRACE_POINTS
 from app.web.session import load
 from planner import RunOptions, Scenario
-from planner.interaction import InteractiveAgents
-from planner.noise import NoisySimulation
+from planner.agents.interaction import InteractiveAgents
+from planner.agents.noise import NoisySimulation
 
 MESSAGE_S = 12.0  # s a message stays in the panel
 

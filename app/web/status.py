@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.noise import CHANCE_MODES
+from planner.agents.noise import CHANCE_MODES
 
 
 def _fmt(x: float | None, spec: str = ".3f") -> str:

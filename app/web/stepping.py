@@ -8,8 +8,8 @@ undone; a master robot's cycles repeat), so a page opened later is never a still
 plots run on across a restart.
 
 Drags while playing follow the pointer within a person's motion bounds
-(:func:`~app.web.session.drag_bounds`, :class:`planner.interaction.MotionLimiter`); while paused
-no time passes and a drag places the group at once.
+(:func:`~app.web.session.drag_bounds`, :class:`planner.agents.interaction.MotionLimiter`); while
+paused no time passes and a drag places the group at once.
 """
 
 from __future__ import annotations
