@@ -16,7 +16,8 @@ if TYPE_CHECKING:
     from planner.agents.world import AgentModel, AgentSnapshot, ellipsoid_matrices, rotation_2d
     from planner.exceptions import EllipsafeError, SpecError
     from planner.model.robot import Robot, load_robot
-    from planner.optimization.decision import DecisionMaker, Goal, PlannerConfig, ReplanResult
+    from planner.optimization.config import Goal, PlannerConfig, ReplanResult
+    from planner.optimization.decision import DecisionMaker
     from planner.optimization.problem import QPWeights
     from planner.safety.index import SafetyParams, SafetyTerms, evaluate
     from planner.scenario.loader import Scenario, list_scenarios, load_scenario
@@ -28,9 +29,9 @@ _WHERE = {
     "JointSpaceEstimator": "planner.agents.estimators",
     "TaskSpaceEstimator": "planner.agents.estimators",
     "DecisionMaker": "planner.optimization.decision",
-    "Goal": "planner.optimization.decision",
-    "PlannerConfig": "planner.optimization.decision",
-    "ReplanResult": "planner.optimization.decision",
+    "Goal": "planner.optimization.config",
+    "PlannerConfig": "planner.optimization.config",
+    "ReplanResult": "planner.optimization.config",
     "EllipsafeError": "planner.exceptions",
     "SpecError": "planner.exceptions",
     "MotionBounds": "planner.agents.prediction_set",

@@ -22,8 +22,10 @@ from planner.agents.prediction_set import JointSpaceSetEstimator, TaskSpaceSetEs
 from planner.agents.world import as_master
 from planner.exceptions import SpecError
 from planner.model.ik import solve_ik
-from planner.optimization.decision import DecisionMaker, Goal, PlannerConfig, ReplanResult, rollout
+from planner.optimization.config import Goal, PlannerConfig, ReplanResult
+from planner.optimization.decision import DecisionMaker
 from planner.optimization.problem import QPWeights
+from planner.optimization.verification import rollout
 from planner.safety.index import SafetyParams, evaluate
 from planner.scenario.loader import Scenario
 
@@ -89,7 +91,7 @@ class RunOptions:
     # acceleration from the last three measurements (the default with exact sensing).
     estimator: str = "ca"
     # Real time: every replan ends within T_c·Δt
-    # (planner.optimization.decision.PlannerConfig.deadline_s), as in the browser demo. Off for
+    # (planner.optimization.config.PlannerConfig.deadline_s), as in the browser demo. Off for
     # deterministic headless runs.
     realtime: bool = False
     # Control steps past the horizon the soft look-ahead rows check (None: the scenario's
@@ -341,7 +343,7 @@ class Simulation:
         )
 
     def _emergency(self, exc: Exception) -> ReplanResult:
-        from planner.optimization.decision import brake_inputs
+        from planner.optimization.fallback import brake_inputs
 
         n = self.robot.n
         u = brake_inputs(self.z[n:], self.robot.acc_limit, self.config.dt, self.config.N)

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import least_squares
 
-from planner.agents.world import SKELETON_DOFS, Skeleton, base_rotation
+from planner.agents.human import SKELETON_DOFS, Skeleton
+from planner.agents.world import base_rotation
 from planner.model.ik import solve_ik
 from planner.model.robot import Robot, load_robot
 from planner.scenario.loader import Scenario, load_scenario

@@ -51,7 +51,8 @@ import numpy as np  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
 
 from planner.agents.bounds_check import BOUNDS_RTOL, BoundsMonitor, material_points  # noqa: E402
-from planner.agents.world import HumanAgents, Keyframes  # noqa: E402
+from planner.agents.human import HumanAgents  # noqa: E402
+from planner.agents.world import Keyframes  # noqa: E402
 from planner.exceptions import SpecError  # noqa: E402
 from planner.safety.index import evaluate  # noqa: E402
 from planner.scenario.loader import Scenario, load_scenario  # noqa: E402
@@ -353,7 +354,7 @@ def itri_hrc_variant(rng: np.random.Generator, kind: str) -> tuple[dict, dict]:
     skeleton = motion.skeleton  # type: ignore[union-attr]
     kf = doc["agents"]["keyframes"]
     dofs = [k for k in kf if k != "time"]
-    from planner.agents.world import SKELETON_DOFS
+    from planner.agents.human import SKELETON_DOFS
 
     table = np.array([kf.get(d, [0.0] * len(kf["time"])) for d in SKELETON_DOFS]).T
     rest, reach = table[0], table[2]  # shipped: rest, reach (held), rest

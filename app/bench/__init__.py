@@ -8,7 +8,7 @@ the goal and the time of a replan (mean and p99 of ``time_s``, mean ``linearize_
 dissertation's figures of Tables 5.2 and 5.4 (:data:`DISSERTATION`, hard-coded from the text).
 
 Every ``osqp.OSQP.solve`` call during a run is timed, and so is every Clarabel backup solve
-(:class:`planner.optimization.problem.CompiledOSQP` hands a QP that OSQP did not converge within its
+(:class:`planner.optimization.backend.CompiledOSQP` hands a QP that OSQP did not converge within its
 iteration budget to Clarabel), which gives per replan the time the bare solvers needed; the *floor*
 of a scenario/formulation is mean(``linearize_s``) + mean(bare solver time),
 and the ratio of the whole mean replan to that floor says how much the rest (CVXPY's parameter
@@ -20,7 +20,7 @@ plan came closest to S_a):
 * gradients: values and gradients of every safety row of the horizon by ``link_state`` +
   ``evaluate(gradients=True)`` (analytic) against ``numerical_gradients`` (Algorithm 1);
 * solver overhead: ``qp.solve(fast=False)`` (CVXPY's ``Problem.solve``) against
-  ``qp.solve(fast=True)`` (:class:`planner.optimization.problem.CompiledOSQP`) against the bare
+  ``qp.solve(fast=True)`` (:class:`planner.optimization.backend.CompiledOSQP`) against the bare
   ``qp._compiled.solver.solve()`` after the update, all warm-started on the same data.
 
 The first replan of every run (CVXPY canonicalisation and OSQP setup happen there) is left out of

@@ -38,7 +38,8 @@ import numpy as np
 from app.bench.config import MAX_AGENTS, ScalingConfig
 from app.bench.timing import SolverTimer, machine_info
 from planner import RunOptions, Simulation, load_scenario
-from planner.agents.world import FreeEllipsoids, HumanAgents, Keyframes
+from planner.agents.human import FreeEllipsoids, HumanAgents
+from planner.agents.world import Keyframes
 from planner.exceptions import EllipsafeError
 from planner.scenario.loader import N_RANGE
 

@@ -15,12 +15,12 @@ import numpy as np
 import osqp
 import scipy
 
-from planner.optimization.problem import CompiledOSQP
+from planner.optimization.backend import CompiledOSQP
 
 
 class SolverTimer:
     """Times every bare solver call while active: ``osqp.OSQP.solve`` and the Clarabel backup
-    (:meth:`planner.optimization.problem.CompiledOSQP._clarabel`), class-level patches restored on
+    (:meth:`planner.optimization.backend.CompiledOSQP._clarabel`), class-level patches restored on
     exit.
 
     ``total`` is the accumulated wall-clock time of those calls and ``calls`` the number of OSQP

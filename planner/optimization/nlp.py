@@ -15,16 +15,11 @@ from scipy.optimize import minimize
 
 from planner.agents.estimators import AgentPrediction
 from planner.model.robot import Robot
-from planner.optimization.decision import (
-    DecisionMaker,
-    Goal,
-    PlannerConfig,
-    ReplanResult,
-    momentum_margin,
-    rollout,
-    rows_from_terms,
-)
-from planner.optimization.problem import discrete_model
+from planner.optimization.blocks import discrete_model
+from planner.optimization.config import Goal, PlannerConfig, ReplanResult
+from planner.optimization.decision import DecisionMaker
+from planner.optimization.linearization import momentum_margin, rows_from_terms
+from planner.optimization.verification import rollout
 from planner.safety.index import evaluate
 
 

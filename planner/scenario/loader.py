@@ -36,21 +36,18 @@ from typing import Any
 
 import numpy as np
 
-from planner.agents.prediction_set import PERSON_MAX_ACCELERATION, PERSON_MAX_SPEED, MotionBounds
-from planner.agents.world import (
+from planner.agents.human import (
     SKELETON_DIMENSIONS,
     SKELETON_DOFS,
-    AgentModel,
     BoneEllipsoid,
     FreeEllipsoids,
     HumanAgents,
-    Keyframes,
-    MasterRobotAgents,
     Skeleton,
     SkeletonMotion,
-    rotation_2d,
-    rotation_rpy,
 )
+from planner.agents.master_robot import MasterRobotAgents
+from planner.agents.prediction_set import PERSON_MAX_ACCELERATION, PERSON_MAX_SPEED, MotionBounds
+from planner.agents.world import AgentModel, Keyframes, rotation_2d, rotation_rpy
 from planner.exceptions import SpecError
 from planner.model.robot import Robot, load_robot
 from planner.scenario.paths import SCENARIOS_DIR
@@ -76,7 +73,7 @@ PARAM_RANGES: dict[str, tuple[float, float]] = {
     "jerk_limit": (
         1.0,
         1e6,
-    ),  # rad/s³ (optional; planner.optimization.decision.PlannerConfig.jerk_limit)
+    ),  # rad/s³ (optional; planner.optimization.config.PlannerConfig.jerk_limit)
 }
 #: Ranges of the top-level numbers (dt in s) and counts that keep a load and a run bounded.
 DT_RANGE = (1e-4, 1.0)

@@ -7,8 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from planner.agents.human import FreeEllipsoids, HumanAgents
 from planner.agents.interaction import InteractiveAgents
-from planner.agents.world import FreeEllipsoids, HumanAgents, Keyframes, rotation_2d
+from planner.agents.world import Keyframes, rotation_2d
 from planner.exceptions import EllipsafeError
 from planner.scenario.loader import load_scenario
 

@@ -7,14 +7,9 @@ import itertools
 import numpy as np
 import pytest
 
-from planner.agents.world import (
-    AgentModel,
-    HumanAgents,
-    Keyframes,
-    MasterRobotAgents,
-    SpeedProfile,
-    min_jerk,
-)
+from planner.agents.human import HumanAgents
+from planner.agents.master_robot import MasterRobotAgents, SpeedProfile
+from planner.agents.world import AgentModel, Keyframes, min_jerk
 from planner.exceptions import SpecError
 from planner.model.ik import solve_ik, track_path
 from planner.model.robot import load_robot

@@ -10,14 +10,11 @@ import numpy as np
 import pytest
 
 from planner.agents.estimators import AgentPrediction
-from planner.optimization.decision import (
-    BOUND_INSET,
-    DecisionMaker,
-    brake_inputs,
-    rollout,
-    saturate_inputs,
-)
-from planner.optimization.problem import discrete_model
+from planner.optimization.blocks import discrete_model
+from planner.optimization.decision import DecisionMaker
+from planner.optimization.fallback import brake_inputs
+from planner.optimization.linearization import BOUND_INSET
+from planner.optimization.verification import rollout, saturate_inputs
 from planner.safety.index import SafetyParams, evaluate
 from planner.scenario.loader import load_scenario
 from planner.simulation import RunOptions, Simulation, planner_config
@@ -286,7 +283,7 @@ def test_lookahead_rows_linearise_the_parked_robot_against_the_nearest_agents(
     q_N^0 against one agent moved on at its step-N velocity: gradient by central differences of
     the nonlinear rows, constant term from their value, and the agents kept per (sample, link)
     are the nearest ones, by brute force over all of them."""
-    from planner.optimization.decision import LOOKAHEAD_AGENTS, _momentum_bound
+    from planner.optimization.linearization import LOOKAHEAD_AGENTS, _momentum_bound
 
     scenario = load_scenario("two_link_hrc")  # 8 agent ellipsoids: the selection matters
     sim = Simulation(scenario, RunOptions(formulation="qp", candidate=candidate, lookahead=16))

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from planner.optimization.problem import PAD_RHS, QPProblem, QPWeights, discrete_model
+from planner.optimization.blocks import discrete_model
+from planner.optimization.problem import PAD_RHS, QPProblem, QPWeights
 
 N, n, m, CAP = 6, 3, 3, 5
 
@@ -206,7 +207,7 @@ def test_an_unconverged_osqp_solve_is_finished_by_clarabel(monkeypatch: pytest.M
     """Out of ADMM iterations, the fast path hands the same data to Clarabel: its answer is the
     problem's optimum (CVXPY's own Clarabel solve as reference), and OSQP, warm-started from it
     (primal and dual), needs only its first termination check on the next solve."""
-    import planner.optimization.problem as qp_module
+    import planner.optimization.backend as qp_module
 
     qp = _filled(np.random.default_rng(4))
     G = qp.safety_matrix()
@@ -229,7 +230,7 @@ def test_an_unconverged_osqp_solve_is_finished_by_clarabel(monkeypatch: pytest.M
 def test_a_stall_lasts_while_clarabel_rides_coupled_rows(monkeypatch: pytest.MonkeyPatch) -> None:
     """After OSQP failed, Clarabel keeps solving while its solution has an active coupled row
     (here x₁ + x₂ ≤ b; the bounds do not count); the solve after one without goes to OSQP."""
-    from planner.optimization.problem import OSQP_SETTINGS, CompiledOSQP
+    from planner.optimization.backend import OSQP_SETTINGS, CompiledOSQP
 
     x = cp.Variable(2)
     c, b = cp.Parameter(2), cp.Parameter()
@@ -264,7 +265,7 @@ def test_under_a_time_limit_osqp_leaves_clarabel_the_time_of_a_backup() -> None:
     """With a time limit OSQP stops early enough for a Clarabel backup to finish: before the
     first backup it leaves BACKUP_COST_ITERS of its last time per iteration, afterwards the
     last backup's duration; without a time limit it has none."""
-    from planner.optimization.problem import BACKUP_COST_ITERS, OSQP_SETTINGS, CompiledOSQP
+    from planner.optimization.backend import BACKUP_COST_ITERS, OSQP_SETTINGS, CompiledOSQP
 
     x, c = cp.Variable(2), cp.Parameter(2)
     problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [x >= -10, x <= 10])  # no stall
@@ -300,7 +301,7 @@ def test_a_stalled_osqp_under_a_time_limit_leaves_clarabel_time_to_finish(
     """An OSQP that spends its whole time limit without converging (a stall) still leaves the
     backup its reserve, and Clarabel finishes the QP; a finished backup sets the reserve to its
     own duration, one cut short by its time limit never lowers it."""
-    from planner.optimization.problem import OSQP_SETTINGS, CompiledOSQP
+    from planner.optimization.backend import OSQP_SETTINGS, CompiledOSQP
 
     x, c = cp.Variable(2), cp.Parameter(2)
     problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [x >= -10, x <= 10])
@@ -374,7 +375,7 @@ def test_the_backup_with_selected_rows_solves_the_full_problem(seed: int) -> Non
 def test_the_backup_needs_more_rounds_when_binding_rows_were_left_out() -> None:
     """With the zero vector as reference every safety row (slack 0.3 > BACKUP_SLACK there) is
     left out; those that bind at the optimum come back in a second round."""
-    import planner.optimization.problem as qp_module
+    import planner.optimization.backend as qp_module
 
     qp = _filled(np.random.default_rng(8))
     G = np.zeros((N, CAP, 2 * n))
@@ -433,7 +434,7 @@ def test_a_failed_backup_while_stalled_goes_back_to_osqp(monkeypatch: pytest.Mon
     """A stall sends the next solve to Clarabel without trying OSQP; if Clarabel then fails
     (an exception, a numerical error) the same solve falls back to OSQP and the stall ends,
     instead of returning no solution and staying stalled."""
-    from planner.optimization.problem import OSQP_SETTINGS, CompiledOSQP
+    from planner.optimization.backend import OSQP_SETTINGS, CompiledOSQP
 
     x = cp.Variable(2)
     c, b = cp.Parameter(2), cp.Parameter()

@@ -7,7 +7,8 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from planner.optimization.problem import TAIL_PENALTY, QPProblem, QPWeights, _shift_block
+from planner.optimization.blocks import TAIL_PENALTY, _shift_block
+from planner.optimization.problem import QPProblem, QPWeights
 
 W = QPWeights(k_p=40.0, k_pns=0.04, k_u=0.0025, k_v=0.5)
 N, n, m, CAP, Q_ONLY = 10, 3, 3, 4, 2
@@ -120,7 +121,7 @@ def test_an_inaccurate_infeasibility_certificate_goes_to_the_backup(
 ) -> None:
     """OSQP's "primal infeasible inaccurate" is checked by Clarabel (a feasible QP: solved);
     an accurate certificate is still trusted."""
-    from planner.optimization.problem import CompiledOSQP
+    from planner.optimization.backend import CompiledOSQP
 
     qp = _problem(4)
     qp.compile()
