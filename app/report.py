@@ -8,8 +8,9 @@ from typing import Any
 import numpy as np
 
 from app.output import write_json
+from planner.run_log import RunLog, summarize
 from planner.scenario.loader import Scenario
-from planner.simulation import RunLog, Simulation, summarize
+from planner.simulation import Simulation
 
 
 def _finite(x: float) -> float | None:

@@ -19,9 +19,10 @@ if TYPE_CHECKING:
     from planner.optimization.config import Goal, PlannerConfig, ReplanResult
     from planner.optimization.decision import DecisionMaker
     from planner.optimization.problem import QPWeights
+    from planner.run_log import RunLog, summarize
     from planner.safety.index import SafetyParams, SafetyTerms, evaluate
     from planner.scenario.loader import Scenario, list_scenarios, load_scenario
-    from planner.simulation import RunLog, RunOptions, Simulation, summarize
+    from planner.simulation import RunOptions, Simulation
 
 #: public name -> the module that defines it (the same names as ``__all__``)
 _WHERE = {
@@ -44,10 +45,10 @@ _WHERE = {
     "Scenario": "planner.scenario.loader",
     "list_scenarios": "planner.scenario.loader",
     "load_scenario": "planner.scenario.loader",
-    "RunLog": "planner.simulation",
+    "RunLog": "planner.run_log",
     "RunOptions": "planner.simulation",
     "Simulation": "planner.simulation",
-    "summarize": "planner.simulation",
+    "summarize": "planner.run_log",
     "AgentModel": "planner.agents.world",
     "AgentSnapshot": "planner.agents.world",
     "ellipsoid_matrices": "planner.agents.world",

@@ -21,8 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from planner.run_log import summarize
 from planner.scenario.loader import load_scenario
-from planner.simulation import RunOptions, Simulation, summarize
+from planner.simulation import RunOptions, Simulation
 
 TARGET = 1.5
 

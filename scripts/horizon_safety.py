@@ -5,7 +5,7 @@
 Each N runs the first ``--steps`` control steps of ``itri_hrc`` with the horizon replaced
 (k_p = k_p_factor·N/k_po, as the loader does: ``app.scaling.with_horizon``), once per
 prediction, and prints max SI, silent violation steps, agent-caused steps, fallbacks and max
-|jerk| from the run's summary (ground truth, planner.simulation.summarize).
+|jerk| from the run's summary (ground truth, planner.run_log.summarize).
 """
 
 from __future__ import annotations
@@ -13,8 +13,9 @@ from __future__ import annotations
 import argparse
 
 from app.scaling import with_horizon
+from planner.run_log import summarize
 from planner.scenario.loader import load_scenario
-from planner.simulation import PREDICTIONS, RunOptions, Simulation, summarize
+from planner.simulation import PREDICTIONS, RunOptions, Simulation
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -41,8 +41,9 @@ from typing import Any
 
 import numpy as np
 
+from planner.run_log import summarize
 from planner.scenario.loader import Scenario, load_scenario
-from planner.simulation import RunOptions, Simulation, summarize
+from planner.simulation import RunOptions, Simulation
 
 SEED = 20141
 MAX_STEPS = 1500
@@ -127,8 +128,8 @@ def scenario_for(scn: Scenario, qs: np.ndarray, qg: np.ndarray, worker: bool) ->
 def violation_details(sim: Simulation, log: Any, S_a: float) -> dict[str, Any] | None:
     """Where a run exceeds S_a + 1e-3 on ground truth: first, last and worst step, the worst
     link / agent-ellipsoid pair at the worst step (its d²), and the governing replans' status."""
+    from planner.run_log import VIOLATION_TOL
     from planner.safety.index import evaluate
-    from planner.simulation import VIOLATION_TOL
 
     bad = [k for k, st in enumerate(log.steps) if st.si > S_a + VIOLATION_TOL]
     if not bad:

@@ -54,11 +54,12 @@ from planner.agents.bounds_check import BOUNDS_RTOL, BoundsMonitor, material_poi
 from planner.agents.human import HumanAgents  # noqa: E402
 from planner.agents.world import Keyframes  # noqa: E402
 from planner.exceptions import SpecError  # noqa: E402
+from planner.run_log import summarize  # noqa: E402
 from planner.safety.index import evaluate  # noqa: E402
 from planner.scenario.loader import Scenario, load_scenario  # noqa: E402
 from planner.scenario.paths import SCENARIOS_DIR  # noqa: E402
 from planner.scenario.tomlio import read_toml  # noqa: E402
-from planner.simulation import RunOptions, Simulation, planner_config, summarize  # noqa: E402
+from planner.simulation import RunOptions, Simulation, planner_config  # noqa: E402
 
 FAMILIES = ("two_link_hrc", "itri_hrc", "two_link_rrc")
 #: Share of the variants per family (two_link_hrc, itri_hrc, two_link_rrc).

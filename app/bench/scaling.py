@@ -41,7 +41,7 @@ from planner import RunOptions, Simulation, load_scenario
 from planner.agents.human import FreeEllipsoids, HumanAgents
 from planner.agents.world import Keyframes
 from planner.exceptions import EllipsafeError
-from planner.scenario.loader import N_RANGE
+from planner.scenario.reader import N_RANGE
 
 # Moving spheres (agent series): centres in a box beside the ITRI arm, on the worker's side,
 # keyframed through SPHERE_WAYPOINTS random points (minimum-jerk segments, at rest at each).

@@ -16,7 +16,7 @@ NOISE_MODES: tuple[str, ...] = ("none", "kf", "chance", "kf_chance")
 #: The chance-constraint risk α of (6.5) (the same as :data:`planner.agents.noise.DEFAULT_ALPHA`).
 DEFAULT_ALPHA = 0.05
 #: Largest σ accepted (m, or rad on a master's joints): 1e300 overflowed the safety index.
-#: The same as :data:`planner.scenario.loader.MAX_SIGMA`.
+#: The same as :data:`planner.scenario.reader.MAX_SIGMA`.
 MAX_SIGMA = 1.0
 #: The agent prediction of a run that names none (:data:`planner.simulation.DEFAULT_PREDICTION`).
 DEFAULT_PREDICTION = "point"

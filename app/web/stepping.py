@@ -8,7 +8,7 @@ undone; a master robot's cycles repeat), so a page opened later is never a still
 plots run on across a restart.
 
 Drags while playing follow the pointer within a person's motion bounds
-(:func:`~app.web.session.drag_bounds`, :class:`planner.agents.interaction.MotionLimiter`); while
+(:func:`~app.web.session.drag_bounds`, :class:`planner.agents.followers.MotionLimiter`); while
 paused no time passes and a drag places the group at once.
 """
 

@@ -28,189 +28,17 @@ demo is paused: no time passes) a drag places the group at once, as before.
 
 from __future__ import annotations
 
-import math
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from planner.exceptions import EllipsafeError, SpecError
+from planner.agents.followers import MotionLimiter, Pose, PoseFollower
+from planner.agents.master_drag import IKSolver, MasterFollowing, _MasterHold, default_ik
+from planner.exceptions import EllipsafeError
 
-#: The pointer "outruns" a follower once it is farther ahead than the follower's steady lag at
-#: full speed (v²/2a, the distance it needs to stop) plus this margin (m).
-OUTRUN_MARGIN = 0.02
-_REACHED = 1e-9  # m (or rad): closer than this, a follower slower than one step's Δv stops on it
-
-
-class MotionLimiter:
-    """A point following a target with bounded speed and acceleration (a second-order follower).
-
-    Each :meth:`step` of Δt heads for the target at the highest speed from which it can still stop
-    on it (decelerating by ``max_acceleration``·Δt per step: from distance d that is
-    a·Δt·(√(1/4 + 2d/(aΔt²)) − 1/2), and never more than d/Δt or ``max_speed``), changing its
-    velocity by at most ``max_acceleration``·Δt. So, at every step, with p_k its positions:
-    ‖p_(k+1) − p_k‖/Δt ≤ max_speed and ‖p_(k+1) − 2p_k + p_(k−1)‖/Δt² ≤ max_acceleration; a target
-    that stops is reached exactly, with zero velocity, without overshooting it.
-
-    Args:
-        max_speed: bound on the speed (m/s, or rad/s for an angle), > 0.
-        max_acceleration: bound on the acceleration (m/s², rad/s²), > 0.
-        dt: the step Δt (s), > 0.
-        position: the start (any shape: a point (m,), an angle (1,), …); it starts at rest.
-
-    Raises:
-        EllipsafeError: a bound or Δt not a positive finite number, a non-finite start.
-    """
-
-    def __init__(
-        self, max_speed: float, max_acceleration: float, dt: float, position: np.ndarray
-    ) -> None:
-        for name, value in (
-            ("max_speed", max_speed),
-            ("max_acceleration", max_acceleration),
-            ("dt", dt),
-        ):
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise EllipsafeError(
-                    f"motion limiter: {name} must be a positive number, got {value!r}"
-                )
-        self.max_speed = float(max_speed)
-        self.max_acceleration = float(max_acceleration)
-        self.dt = float(dt)
-        self.outrun_distance = self.max_speed**2 / (2 * self.max_acceleration) + OUTRUN_MARGIN
-        self.reset(position)
-
-    def reset(self, position: np.ndarray) -> None:
-        """Put the follower at ``position``, at rest."""
-        p = np.array(position, dtype=float)
-        if not np.all(np.isfinite(p)):
-            raise EllipsafeError("motion limiter: the position must be finite")
-        self.position = p
-        self.velocity = np.zeros_like(p)
-        self.distance = 0.0  # to the target after the last step
-
-    @property
-    def outrun(self) -> bool:
-        """The target is farther ahead than the follower can keep up with (after the last step)."""
-        return self.distance > self.outrun_distance
-
-    def stopping_speed(self, distance: float) -> float:
-        """The highest speed from which the follower stops within ``distance`` (≥ 0)."""
-        a_dt = self.max_acceleration * self.dt
-        n = math.sqrt(0.25 + 2.0 * distance / (a_dt * self.dt)) - 0.5  # steps of braking
-        return min(self.max_speed, a_dt * n, distance / self.dt)
-
-    def step(self, target: np.ndarray) -> np.ndarray:
-        """Advance one step Δt towards ``target`` (the position's shape); returns the new position.
-
-        Raises:
-            EllipsafeError: a target of another shape or not finite (the follower is unchanged).
-        """
-        target = np.asarray(target, dtype=float)
-        if target.shape != self.position.shape or not np.all(np.isfinite(target)):
-            raise EllipsafeError(
-                f"motion limiter: the target must be {self.position.shape} finite numbers"
-            )
-        a_dt = self.max_acceleration * self.dt
-        error = target - self.position
-        d = float(np.linalg.norm(error))
-        if d <= _REACHED and float(np.linalg.norm(self.velocity)) <= a_dt:
-            self.position, self.velocity, self.distance = target.copy(), np.zeros_like(error), 0.0
-            return self.position.copy()
-        desired = error * (self.stopping_speed(d) / d) if d > 0 else np.zeros_like(error)
-        dv = desired - self.velocity
-        norm = float(np.linalg.norm(dv))
-        if norm > a_dt:
-            dv *= a_dt / norm
-        self.velocity = self.velocity + dv  # between v and v_des: never above max_speed
-        speed = float(np.linalg.norm(self.velocity))
-        if speed > self.max_speed:  # guard against rounding
-            self.velocity *= self.max_speed / speed
-        self.position = self.position + self.velocity * self.dt
-        self.distance = float(np.linalg.norm(target - self.position))
-        return self.position.copy()
-
-
-def _rotation_vector(r: np.ndarray) -> np.ndarray:
-    """Angle (1,) of a 2-D rotation, or the rotation vector (3,) of a 3-D one (log map)."""
-    if r.shape == (2, 2):
-        return np.array([math.atan2(r[1, 0], r[0, 0])])
-    cos = float(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))
-    angle = math.acos(cos)
-    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
-    if angle < 1e-9:
-        return axis / 2.0
-    if math.pi - angle < 1e-6:  # near a half turn: the axis from the symmetric part
-        _, v = np.linalg.eigh((r + r.T) / 2.0)
-        return v[:, -1] * angle
-    return axis * (angle / (2.0 * math.sin(angle)))
-
-
-def _rotation_matrix(w: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`_rotation_vector` (Rodrigues)."""
-    if w.shape == (1,):
-        c, s = math.cos(w[0]), math.sin(w[0])
-        return np.array([[c, -s], [s, c]])
-    angle = float(np.linalg.norm(w))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = w / angle
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
-
-
-class PoseFollower:
-    """A dragged group's pose following the pointer's pose within a person's motion bounds.
-
-    The position follows with a :class:`MotionLimiter` at (``max_speed``, ``max_acceleration``);
-    the rotation (relative to the grab) follows as a rotation vector with the bounds divided by
-    the group's ``reach`` ρ (its farthest surface point from the pivot), so turning alone moves
-    no point of the group faster than ``max_speed`` (a turn during a move adds at most that).
-    """
-
-    def __init__(
-        self, max_speed: float, max_acceleration: float, dt: float, pose: Pose, reach: float
-    ) -> None:
-        rho = max(float(reach), 0.05)
-        self.base = pose.rotation.copy()
-        self.translation = MotionLimiter(max_speed, max_acceleration, dt, pose.position)
-        zero = _rotation_vector(np.eye(len(pose.position)))
-        self.turn = MotionLimiter(max_speed / rho, max_acceleration / rho, dt, zero)
-
-    def reset(self, pose: Pose) -> None:
-        self.translation.reset(pose.position)
-        self.turn.reset(_rotation_vector(pose.rotation @ self.base.T))
-
-    def step(self, target: Pose) -> Pose:
-        position = self.translation.step(target.position)
-        w = self.turn.step(_rotation_vector(target.rotation @ self.base.T))
-        return Pose(position, _rotation_matrix(w) @ self.base)
-
-    @property
-    def outrun(self) -> bool:
-        return self.translation.outrun
-
-
-IKSolver = Callable[[Any, np.ndarray, np.ndarray], np.ndarray | None]
-"""(master robot, target in its base frame (m,), seed q (n,)) -> q, or None when out of reach."""
-
-RETURN_TOL = 1e-6  # rad: a returning master is back on its script once this close
 MAX_CATCH_UP = 100  # follower steps at most per snapshot (a simulation that skipped ahead)
-
-
-@dataclass(frozen=True)
-class Pose:
-    """A rigid pose in task space (m = 2 or 3).
-
-    Attributes:
-        position: (m,).
-        rotation: (m, m), a rotation matrix.
-    """
-
-    position: np.ndarray
-    rotation: np.ndarray
 
 
 def _pose(position: np.ndarray, rotation: np.ndarray | None, m: int) -> Pose:
@@ -221,17 +49,6 @@ def _pose(position: np.ndarray, rotation: np.ndarray | None, m: int) -> Pose:
     if r.shape != (m, m) or not np.allclose(r @ r.T, np.eye(m), atol=1e-6):
         raise EllipsafeError(f"drag: rotation must be a {m}x{m} rotation matrix")
     return Pose(p.copy(), r.copy())
-
-
-def default_ik(robot: Any, target: np.ndarray, q_seed: np.ndarray) -> np.ndarray | None:
-    """Position IK from the current joints (planner.model.ik); None when the target is out of
-    reach."""
-    from planner.model.ik import solve_ik
-
-    try:
-        return solve_ik(robot, target, q_seed=q_seed, restarts=0).q
-    except SpecError:
-        return None
 
 
 @dataclass
@@ -269,18 +86,7 @@ class _GroupHold:
         return np.einsum("ab,kbc->kac", r_rel, self.rotations0)
 
 
-@dataclass
-class _MasterHold:
-    """A master robot following a dragged end-effector target (world frame)."""
-
-    target: np.ndarray
-    q_goal: np.ndarray
-    solved_for: np.ndarray | None = None
-    reachable: bool = True
-    dragging: bool = True
-
-
-class InteractiveAgents:
+class InteractiveAgents(MasterFollowing):
     """An agent model with drags, presenting the wrapped model's interface.
 
     Args:
@@ -583,102 +389,6 @@ class InteractiveAgents:
             if r is not None:
                 rot[hold.indices] = r
         return rot
-
-    # -- master robot -------------------------------------------------------------------------
-
-    def _master_robot(self) -> Any:
-        return self.inner.robot
-
-    def _base_offset(self) -> tuple[np.ndarray, np.ndarray]:
-        """Rotation R_b (m, m) and position p_b (m,) of the master's base in the world."""
-        return np.asarray(self.inner.base_rot, float), np.asarray(self.inner.base_position, float)
-
-    def master_ee(self, q: np.ndarray) -> np.ndarray:
-        """World position of the master's end-effector at joints q."""
-        return np.asarray(self.inner.end_effector_position(q), dtype=float)
-
-    def _master_ellipsoids(
-        self, q: np.ndarray, qd: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """World centres, matrices and centre velocities of the master at joints q, q̇."""
-        centers, matrices = self.inner.ellipsoids_from_joints(q)
-        return centers, matrices, self.inner.ellipsoid_velocities(q, qd)
-
-    def _master_q(self) -> np.ndarray:
-        if self._q is not None:
-            return self._q
-        return np.asarray(self.inner.joint_position(self._last_step or 0), dtype=float)
-
-    def _advance(self, step: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """Master joints (and joint velocities, None when on its script) at ``step``."""
-        prev, prev_step = self._q, self._last_step
-        if prev is not None and step == prev_step:
-            return prev, self._qd
-        q_script = np.asarray(self.inner.joint_position(step), dtype=float)
-        on_script = self._master is None and not self._returning
-        if on_script or prev is None or prev_step is None or step < prev_step:
-            self._q, self._qd, self._last_step = q_script, None, step
-            return q_script, None
-        gap = step - prev_step
-        robot = self._master_robot()
-        goal = q_script if self._master is None else self._master_goal(robot, prev)
-        lim = np.asarray(robot.qd_limit, dtype=float) * self.dt * gap
-        q = np.clip(prev + np.clip(goal - prev, -lim, lim), robot.q_lower, robot.q_upper)
-        qd: np.ndarray | None = (q - prev) / (self.dt * gap)
-        if self._master is None and np.max(np.abs(q - q_script)) <= RETURN_TOL:
-            self._returning = False  # back on the script
-            q, qd = q_script, None
-        self._q, self._qd, self._last_step = q, qd, step
-        return q, qd
-
-    def _master_goal(self, robot: Any, q_now: np.ndarray) -> np.ndarray:
-        hold = self._master
-        assert hold is not None
-        if hold.solved_for is None or not np.array_equal(hold.solved_for, hold.target):
-            rot, off = self._base_offset()
-            local = rot.T @ (hold.target - off)
-            sol = self.ik(robot, local, hold.q_goal if hold.reachable else q_now)
-            hold.solved_for = hold.target.copy()
-            hold.reachable = sol is not None
-            if sol is not None:
-                hold.q_goal = np.asarray(sol, dtype=float)
-        return hold.q_goal
-
-    def predict_from_joints(
-        self, q: np.ndarray, qd: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The estimator's map q_m, q̇_m ↦ world ellipsoids (4.5): forward kinematics only."""
-        inner = getattr(self.inner, "predict_from_joints", None)
-        if inner is not None:
-            return inner(q, qd)
-        return self._master_ellipsoids(q, qd)
-
-    def master_joints(self) -> np.ndarray:
-        """Master joints at the last step the simulation asked for (for drawing)."""
-        return self._master_q().copy()
-
-    def joint_position(self, step: int) -> np.ndarray:
-        """Master joints at ``step`` (what the joint-space estimator measures)."""
-        q, _ = self._advance(step)
-        return q.copy()
-
-    def _master_snapshot(self, step: int) -> Any:
-        q, qd = self._advance(step)
-        base = self.inner.snapshot(step)
-        if qd is None:
-            self._last_centers = np.asarray(base.centers)
-            self._last_matrices = np.asarray(base.matrices)
-            return base
-        centers, matrices, velocities = self._master_ellipsoids(q, qd)
-        self._last_centers = np.asarray(centers)
-        self._last_matrices = np.asarray(matrices)
-        return replace(
-            base,
-            centers=np.asarray(centers, dtype=float),
-            matrices=np.asarray(matrices, dtype=float),
-            velocities=np.asarray(velocities, dtype=float),
-            rotations=None,
-        )
 
     # -- handles ------------------------------------------------------------------------------
 

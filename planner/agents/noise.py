@@ -70,7 +70,8 @@ from planner.agents.kalman import (
     kalman_for,
 )
 from planner.safety.chance import ChanceEstimator
-from planner.scenario.loader import MAX_SIGMA, Scenario
+from planner.scenario.loader import Scenario
+from planner.scenario.reader import MAX_SIGMA
 from planner.simulation import RunOptions, Simulation
 
 MODES: tuple[str, ...] = ("none", "kf", "chance", "kf_chance")

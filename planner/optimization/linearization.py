@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from planner.agents.estimators import AgentPrediction
-from planner.agents.prediction_set import momentum_set_margin
+from planner.agents.set_margin import momentum_set_margin
 from planner.model.robot import LinkState, Robot
 from planner.optimization.config import Goal, PlannerConfig
 from planner.optimization.problem import QPProblem
@@ -67,7 +67,7 @@ def momentum_margin(
 ) -> np.ndarray | float:
     """What the momentum rows add to p_ji per (k, j, i): M_j Φ⁻¹(1 − α) σ_p of (6.44) under
     chance constraints, plus, with a prediction set, M_j times the worst extra approach speed
-    over the set at the links' state (:func:`planner.agents.prediction_set.momentum_set_margin`);
+    over the set at the links' state (:func:`planner.agents.set_margin.momentum_set_margin`);
     0 with neither."""
     return _margin_and_gradient(robot, pred, N, state, gradients=False)[0]
 

@@ -290,8 +290,9 @@ def test_arm_scenarios_store_their_ik_and_follow_the_scaling_rule(name: str) -> 
 @pytest.mark.slow
 def test_panda_avoids_the_worker_and_reaches_its_goal(tmp_path: Path) -> None:
     """panda_hrc headless with QPS: the goal is reached, safe on ground truth, with no stall."""
+    from planner.run_log import summarize
     from planner.scenario.loader import load_scenario
-    from planner.simulation import RunOptions, Simulation, summarize
+    from planner.simulation import RunOptions, Simulation
 
     scn = load_scenario("panda_hrc")
     sim = Simulation(scn, RunOptions(formulation="qps"))

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from planner.model.ik import solve_ik
+from planner.run_log import STALL_STEPS, summarize
 from planner.scenario.loader import Scenario, load_scenario
-from planner.simulation import STALL_STEPS, RunOptions, Simulation, summarize
+from planner.simulation import RunOptions, Simulation
 
 
 class Shifted:

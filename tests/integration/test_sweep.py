@@ -37,7 +37,7 @@ def test_modes_agree() -> None:
     from app.cli.argtypes import DEFAULT_PREDICTION as CLI_PREDICTION
     from app.cli.argtypes import MAX_SIGMA as CLI_MAX_SIGMA
     from planner.agents.noise import DEFAULT_ALPHA
-    from planner.scenario.loader import MAX_SIGMA
+    from planner.scenario.reader import MAX_SIGMA
     from planner.simulation import DEFAULT_PREDICTION
 
     assert NOISE_MODES == MODES

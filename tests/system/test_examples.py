@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 S_A = 1.0  # two_link_hrc's threshold, the one the examples use
-VIOLATION_TOL = 1e-3  # planner.simulation.VIOLATION_TOL
+VIOLATION_TOL = 1e-3  # planner.run_log.VIOLATION_TOL
 MAX_LINES = 46  # "each under ~40 lines"
 
 

@@ -514,7 +514,7 @@ def test_a_hand_dragged_ahead_of_the_robot_and_let_go_is_no_silent_violation(
     """The issue's new-user check: drag a hand ahead of the robot toward the goal and let go.
     With one predicted motion the robot, following the hand, is caught by its stop (SI over
     S_a under verified plans, the hand within its bounds); with the set no step is."""
-    from planner.simulation import violation_counts
+    from planner.run_log import violation_counts
 
     app = fresh
     silent = {}

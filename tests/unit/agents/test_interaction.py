@@ -169,7 +169,7 @@ def _time_optimal(d: float, v: float, a: float) -> float:
 
 @pytest.mark.parametrize("jump", [0.004, 0.05, 0.3, 1.5])
 def test_a_limiter_reaches_a_still_target_exactly_within_its_bounds(jump: float) -> None:
-    from planner.agents.interaction import MotionLimiter
+    from planner.agents.followers import MotionLimiter
 
     target = np.array([0.6, -0.8]) * jump
     f = MotionLimiter(V_MAX, A_MAX, DT, np.zeros(2))
@@ -188,7 +188,7 @@ def test_a_limiter_follows_a_jumpy_pointer_and_says_when_it_is_outrun() -> None:
     """A pointer sent in jumps (every 12 steps, as a slow page does) along a path a person could
     make: the follower stays within the bounds, is never outrun, and ends on the pointer. A flick
     of 1 m in one event outruns it."""
-    from planner.agents.interaction import MotionLimiter
+    from planner.agents.followers import MotionLimiter
 
     rng = np.random.default_rng(7)
     t = np.arange(300) * DT
@@ -210,7 +210,7 @@ def test_a_limiter_follows_a_jumpy_pointer_and_says_when_it_is_outrun() -> None:
 
 
 def test_a_limiter_refuses_bad_bounds_and_targets() -> None:
-    from planner.agents.interaction import MotionLimiter
+    from planner.agents.followers import MotionLimiter
 
     for v, a, dt in ((0.0, 1.0, 0.01), (1.0, -1.0, 0.01), (float("nan"), 1.0, 0.01), (1, 1, 0)):
         with pytest.raises(EllipsafeError):
@@ -225,7 +225,7 @@ def test_a_limiter_refuses_bad_bounds_and_targets() -> None:
 def test_rotation_vectors_match_scipy() -> None:
     from scipy.spatial.transform import Rotation
 
-    from planner.agents.interaction import _rotation_matrix, _rotation_vector
+    from planner.agents.followers import _rotation_matrix, _rotation_vector
 
     rng = np.random.default_rng(3)
     for w in [*rng.normal(size=(20, 3)), np.array([0.0, 0.0, np.pi - 1e-8]), np.zeros(3)]:

@@ -12,19 +12,19 @@ from hypothesis import strategies as st
 from planner.agents.bounds_check import BoundsMonitor
 from planner.agents.estimators import AgentPrediction
 from planner.agents.prediction_set import (
-    JointSpaceSetEstimator,
     MotionBounds,
     joint_space_set,
     lever_arms,
     minkowski_ball,
-    momentum_set_margin,
     task_space_set,
-    zonotope_distance,
 )
+from planner.agents.set_estimators import JointSpaceSetEstimator
+from planner.agents.set_margin import momentum_set_margin, zonotope_distance
 from planner.agents.world import rotation_rpy
 from planner.model.robot import load_robot
+from planner.run_log import RunLog, StepRecord, violation_counts
 from planner.scenario.loader import load_scenario
-from planner.simulation import RunLog, RunOptions, Simulation, StepRecord, violation_counts
+from planner.simulation import RunOptions, Simulation
 
 RNG = np.random.default_rng(7)
 
@@ -309,7 +309,7 @@ def test_a_hand_that_stops_ahead_of_the_robot_is_no_silent_violation() -> None:
 
 def test_switching_the_prediction_during_a_run_rebuilds_the_estimator() -> None:
     from planner.agents.noise import NoisySimulation
-    from planner.agents.prediction_set import TaskSpaceSetEstimator
+    from planner.agents.set_estimators import TaskSpaceSetEstimator
 
     sc = load_scenario("two_link_hrc")
     sim = NoisySimulation(sc, RunOptions(), mode=None, sigma=0.0)
