@@ -94,18 +94,18 @@ def cli(tree: Path, *argv: str) -> None:
         raise SystemExit(f"{tree}: ellipsafe {' '.join(argv)} failed:\n{res.stderr[-2000:]}")
 
 
-def runs() -> list[tuple[str, str, int, str]]:
+def runs(scenarios: tuple[str, ...] = SCENARIOS) -> list[tuple[str, str, int, str]]:
     return [
         (name, form, cand, pred)
         for pred in PREDICTIONS
-        for name in SCENARIOS
+        for name in scenarios
         for form in FORMULATIONS
         for cand in CANDIDATES
     ]
 
 
-def run_matrix(tree: Path, out: Path, say: Any) -> None:
-    for name, form, cand, pred in runs():
+def run_matrix(tree: Path, out: Path, scenarios: tuple[str, ...], say: Any) -> None:
+    for name, form, cand, pred in runs(scenarios):
         folder = out / f"{name}_{form}_c{cand}_{pred}"
         t0 = time.perf_counter()
         cli(tree, "run", name, "--formulation", form, "--candidate", str(cand),
@@ -195,6 +195,13 @@ def main(argv: list[str] | None = None) -> int:
         "--out", type=Path, default=None, help="keep the runs here (default: a temporary folder)"
     )
     parser.add_argument("--skip-bench", action="store_true", help="the 32 runs only")
+    parser.add_argument(
+        "--scenarios",
+        nargs="+",
+        choices=SCENARIOS,
+        default=SCENARIOS,
+        help="a subset (a quick check)",
+    )
     args = parser.parse_args(argv)
 
     def say(msg: str) -> None:
@@ -221,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
                 check_tree(tree)
             for side, tree in trees.items():
                 say(f"{side}: {tree}")
-                run_matrix(tree, out / side, say)
+                run_matrix(tree, out / side, tuple(args.scenarios), say)
                 if not args.skip_bench:
                     t0 = time.perf_counter()
                     run_bench(tree, out / side / "bench")
@@ -235,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"base {args.base} ({rev}) against the working tree (HEAD {head})\n")
         print("| run | steps | values compared | differences |")
         print("| --- | --- | --- | --- |")
-        for name, form, cand, pred in runs():
+        for name, form, cand, pred in runs(tuple(args.scenarios)):
             folder = f"{name}_{form}_c{cand}_{pred}"
             n, problems = compare_logs(out / "base" / folder, out / "here" / folder)
             steps = len(json.loads((out / "here" / folder / "log.json").read_text())["steps"])
