@@ -42,19 +42,9 @@ TIMING = frozenset(
 )
 #: the bench's columns that do not depend on the clock
 BENCH_COLUMNS = (
-    "n_variables",
-    "n_equalities",
-    "ineq_min",
-    "ineq_max",
-    "steps_to_goal",
-    "n_steps",
-    "n_replans",
-    "osqp_iters",
-    "backup_solves",
-    "fallbacks",
-    "errors",
-    "max_si",
-)
+    "n_variables", "n_equalities", "ineq_min", "ineq_max", "steps_to_goal", "n_steps",
+    "n_replans", "osqp_iters", "backup_solves", "fallbacks", "errors", "max_si",
+)  # fmt: skip
 CLI = "import sys; from app.cli.main import main; sys.exit(main(sys.argv[1:]))"
 PROBE = "import app, planner; print(planner.__file__); print(app.__file__)"
 
