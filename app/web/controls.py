@@ -12,7 +12,7 @@ from app.web.session import load
 from app.web.status import sensor_text
 from app.web.view import DemoView
 from planner import RunOptions, list_scenarios
-from planner.noise import takes_set
+from planner.agents.noise import takes_set
 
 
 class DemoControls(DemoView):
