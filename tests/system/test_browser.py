@@ -88,11 +88,26 @@ def browser() -> Iterator[Any]:
             b.close()
 
 
+#: Pages opened by the running test, closed after it: a page left open keeps rendering its
+#: scene in software WebGL and slowed the later tests of the module (the narrow-window test
+#: took 282 s behind three open pages, 46 s alone).
+_PAGES: list[Any] = []
+
+
+@pytest.fixture(autouse=True)
+def _close_pages() -> Iterator[None]:
+    yield
+    while _PAGES:
+        with contextlib.suppress(Exception):  # closed by the test already
+            _PAGES.pop().close()
+
+
 def _open(browser: Any, app: Any, width: int = 1400, height: int = 900) -> Any:
     """A page on the demo, connected, with its replay drawn and notifications closed."""
     from playwright.sync_api import expect
 
     page = browser.new_page(viewport={"width": width, "height": height})
+    _PAGES.append(page)
     page.set_default_timeout(TIMEOUT_MS)
     page.goto(app.url)
     expect(page.get_by_text("Connected", exact=True)).to_be_visible(timeout=CONNECT_MS)
