@@ -24,15 +24,39 @@ SCENARIOS = ["two_link_hrc", "two_link_rrc", "itri_hrc", "itri_rrc"]
 S_A_TOL = 1e-3
 
 
-def _surface_points(centers: np.ndarray, P: np.ndarray, n: int) -> np.ndarray:
-    """Dense points on each agent surface (x−c)ᵀP(x−c) = 1, (..., N_o, n_pts, m)."""
-    m = centers.shape[-1]
-    rng = np.random.default_rng(0)
-    dirs = rng.normal(size=(n, m))
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    w, v = np.linalg.eigh(P)  # P = V diag(w) Vᵀ; surface = c + V diag(w^-1/2) s
-    scale = v / np.sqrt(w)[..., None, :]
-    return centers[..., None, :] + np.einsum("...ab,pb->...pa", scale, dirs)
+def _directions(n: int, m: int) -> np.ndarray:
+    """``n`` seeded unit directions in R^m: the sample points' places on the unit sphere."""
+    dirs = np.random.default_rng(0).normal(size=(n, m))
+    return dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+
+
+def sampled_distance_sq(
+    center: np.ndarray, Q: np.ndarray, xo: np.ndarray, P: np.ndarray, dirs: np.ndarray
+) -> np.ndarray:
+    """min over sampled points x of each agent surface (x−c_o)ᵀP(x−c_o) = 1 of (x−c)ᵀQ(x−c).
+
+    center (T, Ne, m), Q (T, Ne, m, m): the link ellipsoids; xo (T, No, m), P (T, No, m, m): the
+    agents; dirs (n, m): unit directions. Returns (T, Ne, No). The surface points are
+    x = c_o + S s with S = V diag(w^-1/2) (P = V diag(w) Vᵀ) and s a direction, so with
+    δ = c_o − c the quadratic form is δᵀQδ + 2 (SᵀQδ)·s + sᵀ(SᵀQS)s: evaluated for every point
+    as two matrix products (the same values as forming every point, ~30× faster).
+    """
+    w, v = np.linalg.eigh(P)
+    S = v / np.sqrt(w)[..., None, :]  # (T, No, m, m)
+    delta = xo[:, None] - center[:, :, None]  # (T, Ne, No, m)
+    QS = np.einsum("teab,tnbc->tenac", Q, S)
+    a = np.einsum("tena,teab,tenb->ten", delta, Q, delta)
+    b = 2.0 * np.einsum("tena,tenab->tenb", delta, QS)
+    C = np.einsum("tnab,tenac->tenbc", S, QS)
+    m = dirs.shape[1]
+    outer = (dirs[:, :, None] * dirs[:, None, :]).reshape(len(dirs), m * m)
+    a, b, C = a.reshape(-1), b.reshape(-1, m), C.reshape(-1, m * m)
+    out = np.empty(len(a))
+    chunk = 2048  # rows of (chunk, n) at a time: ~65 MB with 4000 points
+    for k in range(0, len(a), chunk):
+        sl = slice(k, k + chunk)
+        out[sl] = (a[sl, None] + b[sl] @ dirs.T + C[sl] @ outer.T).min(axis=1)
+    return out.reshape(delta.shape[:3])
 
 
 def recomputed_si(doc: dict) -> np.ndarray:
@@ -45,9 +69,8 @@ def recomputed_si(doc: dict) -> np.ndarray:
     vo = np.array(doc["agents"]["velocities"])
     k_dsi, k_msi = doc["params"]["k_dsi"], doc["params"]["k_msi"]
     state = robot.link_state(q, qd)
-    pts = _surface_points(xo, P, 4000 if robot.task_dim == 3 else 720)  # (T, No, n, m)
-    rel = pts[:, None] - state.center[:, :, None, None, :]  # (T, Ne, No, n, m)
-    d2 = np.einsum("tenpa,teab,tenpb->tenp", rel, state.Q, rel).min(axis=-1)
+    dirs = _directions(4000 if robot.task_dim == 3 else 720, xo.shape[-1])
+    d2 = sampled_distance_sq(state.center, state.Q, xo, P, dirs)
     inside = np.einsum(
         "tena,tnab,tenb->ten",
         state.center[:, :, None, :] - xo[:, None],
@@ -116,3 +139,28 @@ def test_recomputed_si_agrees_with_the_planner_on_a_short_run(tmp_path: Path) ->
     doc = json.loads((out / "log.json").read_text())
     logged = np.array([s["si"] for s in doc["steps"]])
     np.testing.assert_allclose(recomputed_si(doc), logged, rtol=2e-3, atol=1e-6)
+
+
+@pytest.mark.parametrize("m", [2, 3])
+def test_sampled_distance_equals_forming_every_surface_point(m: int) -> None:
+    """The reference's two matrix products give the values of the sample points themselves."""
+    rng = np.random.default_rng(m)
+    T, Ne, No = 3, 2, 4
+
+    def spd(k: int) -> np.ndarray:
+        a = rng.normal(size=(T, k, m, m))
+        return a @ np.swapaxes(a, -1, -2) + 0.1 * np.eye(m)
+
+    center, Q = rng.normal(size=(T, Ne, m)), spd(Ne)
+    xo, P = 3.0 * rng.normal(size=(T, No, m)), spd(No)
+    dirs = _directions(500, m)
+    w, v = np.linalg.eigh(P)
+    points = xo[..., None, :] + np.einsum("tnab,pb->tnpa", v / np.sqrt(w)[..., None, :], dirs)
+    on_surface = np.einsum(
+        "tnpa,tnab,tnpb->tnp", points - xo[..., None, :], P, points - xo[..., None, :]
+    )
+    assert np.allclose(on_surface, 1.0)
+    rel = points[:, None] - center[:, :, None, None]
+    want = np.einsum("tenpa,teab,tenpb->tenp", rel, Q, rel).min(axis=-1)
+    got = sampled_distance_sq(center, Q, xo, P, dirs)
+    assert np.allclose(got, want, rtol=1e-10, atol=1e-12)
