@@ -1,15 +1,22 @@
 """Bad input on the command line: one line on stderr naming the file and key (or the argument),
 exit code 2, no traceback.
 
-Every case runs ``python -m app.cli`` as a subprocess (a few at a time), on bad copies of
-``static_scenarios/two_link_hrc.toml`` (and of ``robots/two_link.toml`` with its URDF, referenced by
-the scenario as a spec path relative to the scenario's folder) written into a temporary folder.
-tests/unit/scenario/test_loader.py checks the loader's messages in detail; here the whole command is
-checked.
+The cases are bad copies of ``static_scenarios/two_link_hrc.toml`` (and of
+``robots/two_link.toml`` with its URDF, referenced by the scenario as a spec path relative to the
+scenario's folder) written into a temporary folder, and bad arguments. The cases of
+:data:`SUBPROCESS` run ``python -m app.cli`` as a subprocess (a few at a time): one per kind of
+input (a scenario file, a robot spec, a URDF, a missing file, an argument, the output folder,
+each sub-command), so the real entry point is checked. The others call
+:func:`app.cli.main.main` in this process with stdout and stderr captured (a subprocess spends
+~3 s importing the planner to read one bad line: 50 of them took 55 s of the suite).
+tests/unit/scenario/test_loader.py checks the loader's messages in detail; here the whole command
+is checked.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import subprocess
 import sys
@@ -296,10 +303,49 @@ OUT_CASE = Case(
 )
 
 
-def _execute(case: Case, folder: Path) -> tuple[Result, list[str]]:
+#: Cases run as a subprocess of ``python -m app.cli`` (the rest in this process).
+SUBPROCESS = {
+    "toml-syntax",
+    "unknown-robot",
+    "broken-urdf",
+    "no-such-file",
+    "serve-unknown-scenario",
+    "steps-text",
+    "serve-port",
+    "seeds-huge",
+    OUT_CASE.id,
+}
+
+
+def _prepare(case: Case, folder: Path) -> tuple[list[str], list[str]]:
     folder.mkdir()
     (folder / "afile").write_text("not a folder\n")
-    argv, names = case.make(folder)
+    return case.make(folder)
+
+
+def _execute_here(case: Case, folder: Path) -> tuple[Result, list[str]]:
+    """The command through :func:`app.cli.main.main` in this process, from ``folder``."""
+    from app.cli.main import main
+
+    argv, names = _prepare(case, folder)
+    out, err = io.StringIO(), io.StringIO()
+    here, root = Path.cwd(), os.environ.pop("ELLIPSAFE_ROOT", None)
+    try:
+        os.chdir(folder)  # nothing is written into the repository
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(argv)
+            except SystemExit as exc:  # argparse's usage errors
+                code = exc.code if isinstance(exc.code, int) else 1
+    finally:
+        os.chdir(here)
+        if root is not None:
+            os.environ["ELLIPSAFE_ROOT"] = root
+    return Result(code, out.getvalue(), err.getvalue()), names
+
+
+def _execute(case: Case, folder: Path) -> tuple[Result, list[str]]:
+    argv, names = _prepare(case, folder)
     environment = {k: v for k, v in os.environ.items() if k != "ELLIPSAFE_ROOT"}
     proc = subprocess.run(
         [sys.executable, "-m", "app.cli", *argv],
@@ -315,13 +361,16 @@ def _execute(case: Case, folder: Path) -> tuple[Result, list[str]]:
 
 @pytest.fixture(scope="module")
 def results(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Result, list[str]]]:
-    """Every case, run four at a time (each is a fresh interpreter importing numpy, cvxpy, …)."""
+    """Every case: those of :data:`SUBPROCESS` four at a time (each a fresh interpreter importing
+    numpy, cvxpy, …) while the others run here, one after the other."""
     base = tmp_path_factory.mktemp("cli")
     cases = [*FILE_CASES, *ARGPARSE_CASES, OUT_CASE]
     assert len({c.id for c in cases}) == len(cases)
+    assert {c.id for c in cases} >= SUBPROCESS
     with ThreadPoolExecutor(max_workers=4) as pool:
-        futures = {c.id: pool.submit(_execute, c, base / c.id) for c in cases}
-        return {k: f.result() for k, f in futures.items()}
+        futures = {c.id: pool.submit(_execute, c, base / c.id) for c in cases if c.id in SUBPROCESS}
+        found = {c.id: _execute_here(c, base / c.id) for c in cases if c.id not in SUBPROCESS}
+        return {**found, **{k: f.result() for k, f in futures.items()}}
 
 
 def _check_one_line(result: Result, names: list[str]) -> None:
