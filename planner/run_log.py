@@ -3,6 +3,7 @@ monitor, and the ``summary`` object of log.json (steps to goal, max SI, jerk, vi
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,6 +21,13 @@ STALL_STEPS = 100
 STALL_PROGRESS = 1e-3  # m
 STALL_PROGRESS_REL = 0.1
 STALL_PROGRESS_Q = 1e-2  # rad (‖q − q_goal‖, once the joint-space attraction is on)
+# A creep is a stall too: before the joint-space attraction is on, the distance to the goal has
+# not halved within CREEP_STEPS control steps (3 s). A geometric creep of 10–25 % per 100 steps
+# passes the test above and reached the goal only after 15–18 s (docs/real_arms.md, defect A);
+# runs that get there without help halved their distance within 3 s (worst 0.55 over 208
+# seeded reach pairs, creeps 0.65–0.70: docs/real_arms.md).
+CREEP_STEPS = 300
+CREEP_RATIO = 0.5
 # A stall while the true SI came above this fraction of S_a is a robot waiting for an agent
 # ("blocked"); below it nothing blocks the robot: the first such stall switches on the
 # joint-space attraction to the goal configuration, a second one is reported as ``stuck``.
@@ -36,9 +44,22 @@ class StallMonitor:
     max_si: float = 0.0  # largest true SI since then
     joint_goal_step: int | None = None  # when the joint-space attraction was switched on
     stuck_step: int | None = None  # when the robot was found stuck (nothing blocking it)
+    # (distance, true SI) of the last CREEP_STEPS + 1 steps, since the last restart
+    recent: deque[tuple[float, float]] = field(
+        default_factory=lambda: deque(maxlen=CREEP_STEPS + 1)
+    )
 
     def update(self, step: int, dist: float, qdist: float, si: float) -> bool:
-        """Record one step; True when the robot has stalled short of the goal."""
+        """Record one step; True when the robot has stalled short of the goal (no progress
+        for STALL_STEPS, or a creep: see CREEP_STEPS)."""
+        self.recent.append((dist, si))
+        if (
+            self.joint_goal_step is None
+            and len(self.recent) == self.recent.maxlen
+            and dist > CREEP_RATIO * self.recent[0][0]
+        ):
+            self.max_si = max(s for _, s in self.recent)  # what the creep window met
+            return True
         moving_q = self.joint_goal_step is not None and qdist < self.best_q - STALL_PROGRESS_Q
         need = max(STALL_PROGRESS, STALL_PROGRESS_REL * self.best) if self.best < np.inf else 0.0
         if dist < self.best - need or moving_q:
@@ -52,6 +73,7 @@ class StallMonitor:
 
     def restart(self, step: int, dist: float, qdist: float) -> None:
         self.best, self.best_q, self.since, self.max_si = dist, qdist, step, 0.0
+        self.recent.clear()
 
 
 @dataclass
