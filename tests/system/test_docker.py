@@ -4,15 +4,18 @@
   absent (and then failed when the environment variable CI is set).
 * The Dockerfile is read, not duplicated: its ``COPY`` lines (filtered by ``.dockerignore``) build
   a copy of the image's ``WORKDIR`` in ``tmp_path``, its ``RUN pip install`` line installs that copy
-  (non-editable) into a fresh virtual environment, and its exact ``CMD`` runs with the image's
+  (non-editable) into a fresh virtual environment (whose dependencies come from the environment
+  running the tests, through a ``.pth`` file: CI's own setup has just installed them from the
+  same pyproject.toml), and its exact ``CMD`` runs with the image's
   ``ENV`` (``ELLIPSAFE_ROOT`` pointing at the copy) -- only the port is replaced by a free one.
   The server must answer HTTP 200 on ``/``, pass the image's own ``HEALTHCHECK`` command, and stop
   within a few seconds of the image's stop signal (``STOPSIGNAL``, default SIGTERM) and of Ctrl+C.
 * As PID 1 of its own PID namespace (what ``docker run`` without ``--init`` gives it, emulated with
   ``unshare``), the server only sees a stop signal it has a handler for.
 
-The fresh install takes 40–100 s (pip may use the local wheel cache); those tests are marked
-``slow`` but are part of the default run.
+The fresh install builds the copy's wheel and installs it (seconds; it took 80–114 s when every
+dependency was installed again); those tests are marked ``slow`` but are part of the default
+run.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import signal
 import socket
 import subprocess
 import sys
+import sysconfig
 import time
 import urllib.request
 from collections.abc import Iterator
@@ -338,6 +342,15 @@ def install(tmp_path_factory: pytest.TempPathFactory) -> Install:
     build_workdir(workdir)
     t0 = time.monotonic()
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    # the dependencies come from the environment running the tests (a .pth file; the fresh
+    # environment's own site-packages stays first), which CI's setup installed from the same
+    # pyproject.toml minutes before: installing all of them again took 80–114 s of the suite
+    where = "import sysconfig; print(sysconfig.get_paths()['purelib'])"
+    site = subprocess.run(
+        [str(venv / "bin" / "python"), "-c", where], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    here = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
+    (Path(site) / "_ellipsafe_test_deps.pth").write_text("\n".join(sorted(here)) + "\n")
     environment = _environment(workdir, venv)
     pip_env = dict(environment)
     pip_env.pop("PIP_NO_CACHE_DIR", None)  # allowed here: the local wheel cache
