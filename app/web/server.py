@@ -66,6 +66,11 @@ class DemoApp(DemoControls):
         super().__init__(scenario, paced=paced, loop=loop, prediction=prediction)
         self.server = viser.ViserServer(host=host, port=port, verbose=verbose)
         self.server.scene.set_up_direction("+z")
+        # no shadow maps and no HDRI environment lighting: in a software-rendered page (no GPU)
+        # the Panda and UR5 of panda_ur5_rrc drew 0.33 frames/s with viser's defaults, 0.97
+        # without shadows and 3.3 without either; two_link_hrc 23 -> 51 (docs/decisions.md)
+        self.server.scene.configure_default_lights(cast_shadow=False)
+        self.server.scene.configure_environment_map(None)
         self._reset_counters()
         self.panel = ControlPanel(self.server.gui, self, list_scenarios(), self._panel_values())
         self.panel.show_scenario(self.scenario.name, self.scenario.description)
