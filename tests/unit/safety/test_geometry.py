@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import brentq
 
@@ -260,6 +260,9 @@ def _rot3(a: float, b: float, c: float) -> np.ndarray:
     st.lists(angle, min_size=6, max_size=6),
     st.lists(coord, min_size=3, max_size=3),
 )
+# found by hypothesis in CI: the link's origin on the agent's surface (f0 = 1), a link of radii
+# 1e-4 (Q ≈ 1e8·I): d² = 1.0e-10 against a bound of 0 (x_t 1e-9 m from the origin)
+@example([1e-4] * 3, [1.0, 1.0, 1e-4], [0.0, 0.201171875, 0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0])
 def test_property_near_degenerate_3d(lq, lp, angles, offset) -> None:
     rq, rp = _rot3(*angles[:3]), _rot3(*angles[3:])
     Q = rq @ np.diag(np.array(lq) ** -2.0) @ rq.T
@@ -272,9 +275,12 @@ def test_property_near_degenerate_3d(lq, lp, angles, offset) -> None:
     if res.overlap:
         assert f0 <= 1.0 + 1e-9 and res.d2 == 0.0
     else:
-        # the surface point on the segment c–x_o is a feasible point: d² ≤ its distance
+        # the surface point on the segment c–x_o is a feasible point: d² ≤ its distance. d² is
+        # in the link's ellipsoid metric (1: its surface), so 1e-9 of slack is far below what
+        # the SI resolves; the solver's point may sit 1e-9 m off, which a link of radius 1e-4
+        # (Q ≈ 1e8) reads as d² ≈ 1e-10
         assert res.d2 <= (o - c) @ Q @ (o - c) * (1 + 1e-9)
-        assert res.d2 <= (1 - 1 / np.sqrt(f0)) ** 2 * ((o - c) @ Q @ (o - c)) * (1 + 1e-6) + 1e-12
+        assert res.d2 <= (1 - 1 / np.sqrt(f0)) ** 2 * ((o - c) @ Q @ (o - c)) * (1 + 1e-6) + 1e-9
 
 
 @settings(max_examples=100, deadline=None)
