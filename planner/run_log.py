@@ -24,8 +24,8 @@ STALL_PROGRESS_Q = 1e-2  # rad (‖q − q_goal‖, once the joint-space attract
 # A creep is a stall too: before the joint-space attraction is on, the distance to the goal has
 # not halved within CREEP_STEPS control steps (3 s). A geometric creep of 10–25 % per 100 steps
 # passes the test above and reached the goal only after 15–18 s (docs/real_arms.md, defect A);
-# runs that get there without help halved their distance within 3 s (worst 0.55 over 208
-# seeded reach pairs, creeps 0.65–0.70: docs/real_arms.md).
+# runs that get there without help halved their distance within 3 s (worst ratio 0.55 over 200
+# seeded reach pairs and the 8 shipped scenarios, creeps 0.65–0.70: scripts/creep_ratio.py).
 CREEP_STEPS = 300
 CREEP_RATIO = 0.5
 # A stall while the true SI came above this fraction of S_a is a robot waiting for an agent
