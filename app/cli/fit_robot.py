@@ -16,7 +16,9 @@ import numpy as np
 from planner.exceptions import EllipsafeError, SpecError
 from planner.model import urdf_packages
 
-#: default acceleration limit per joint: this many times its URDF velocity limit (1/s)
+#: default acceleration limit per joint: this many times its URDF velocity limit (1/s), for the
+#: help text without importing the fit (planner.model.fit.ACC_PER_VELOCITY, checked equal in
+#: tests/integration/test_real_arms.py)
 ACC_PER_VELOCITY = 10.0
 
 
@@ -106,7 +108,14 @@ def _urdf_reference(urdf: str, out: Path) -> str:
 def cmd_fit_robot(args: argparse.Namespace) -> int:
     """Fit the URDF's links, write the spec (checked by loading it) and print the fit."""
     # yourdfpy, trimesh and SciPy's hull (~1 s) only when a robot is fitted
-    from planner.model.fit import ACC_RULE_DOC, default_ee_link, fit_robot, spec_toml
+    from planner.model.fit import ACC_PER_VELOCITY as fit_acc_per_velocity
+    from planner.model.fit import (
+        ACC_RULE_DOC,
+        default_acceleration,
+        default_ee_link,
+        fit_robot,
+        spec_toml,
+    )
     from planner.model.robot import load_robot
 
     out = Path(args.out)
@@ -131,8 +140,7 @@ def cmd_fit_robot(args: argparse.Namespace) -> int:
             )
         acc, rule = np.array(args.acceleration), "given to fit-robot"
     else:
-        vel = np.where(np.isfinite(chain.velocity), chain.velocity, 1.0)
-        acc, rule = ACC_PER_VELOCITY * vel, ACC_RULE_DOC.format(k=ACC_PER_VELOCITY)
+        acc, rule = default_acceleration(chain), ACC_RULE_DOC.format(k=fit_acc_per_velocity)
     name = args.name or out.stem
     text = spec_toml(name, urdf_ref, fit, ee_link, acc, rule)
     tmp = out.with_name(f".{out.stem}.fit-robot.toml")  # checked before it replaces --out

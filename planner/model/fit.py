@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import yourdfpy
@@ -41,6 +42,7 @@ MIN_RADIUS = 0.005
 DECIMALS = 5
 #: how a spec written without explicit accelerations states its rule
 ACC_RULE_DOC = "{k:g}/s x the URDF velocity limits (not in the URDF; fit-robot's default rule)"
+ACC_PER_VELOCITY = 10.0  # 1/s: the default acceleration limits, this times the velocity limits
 #: sides of the circumscribed polygon of a cylinder, subdivisions of a sphere's polytope
 CYLINDER_SIDES = 32
 
@@ -321,9 +323,74 @@ class FitResult:
     hold: dict[str, float]
 
 
+def _rounded(values: np.ndarray) -> list[float]:
+    """The values a spec holds: rounded to DECIMALS (the fit's own values already are)."""
+    return [round(float(v), DECIMALS) + 0.0 for v in values]
+
+
 def _fmt(values: np.ndarray) -> str:
     """Exactly the rounded values that were checked (repr of the rounded float)."""
-    return "[" + ", ".join(repr(round(float(v), DECIMALS) + 0.0) for v in values) + "]"
+    return "[" + ", ".join(repr(v) for v in _rounded(values)) + "]"
+
+
+def _mass(value: float) -> float:
+    return float(f"{value:.4g}")
+
+
+def default_acceleration(chain: Chain) -> np.ndarray:
+    """ACC_PER_VELOCITY × the URDF velocity limits (1 rad/s where a URDF gives none)."""
+    vel = np.where(np.isfinite(chain.velocity), chain.velocity, 1.0)
+    return ACC_PER_VELOCITY * vel
+
+
+def robot_fields(
+    urdf: str | Path,
+    *,
+    name: str | None = None,
+    ee_link: str | None = None,
+    acceleration: np.ndarray | None = None,
+    hold: dict[str, float] | None = None,
+    groups: list[list[str]] | None = None,
+    include_base: bool = False,
+    use_visual: bool = False,
+) -> dict[str, Any]:
+    """The fields of the :class:`~planner.model.robot.Robot` that ``ellipsafe fit-robot`` would
+    write as a spec, without the file: the same fit, the same rounding (see :func:`fit_robot`;
+    ``Robot.from_urdf`` builds the robot from them).
+
+    Args:
+        urdf: the URDF (a path or ``package://example-robot-data/...``).
+        name: the robot's name (default: the URDF file's stem).
+        ee_link: the end-effector link (default: :func:`default_ee_link`).
+        acceleration: |q̈| limits per planned joint (default: :func:`default_acceleration`).
+        hold, groups, include_base, use_visual: as for :func:`fit_robot`.
+
+    Raises:
+        SpecError: as :func:`fit_robot`; an unknown ``ee_link``; ``acceleration`` of the wrong
+            length or not positive.
+    """
+    fit = fit_robot(urdf, hold=hold, groups=groups, include_base=include_base,
+                    use_visual=use_visual)  # fmt: skip
+    chain = fit.chain
+    ee = chain.link_index(ee_link or default_ee_link(chain))
+    acc = default_acceleration(chain) if acceleration is None else np.asarray(acceleration, float)
+    if acc.shape != (chain.n,) or not np.all(acc > 0):
+        raise SpecError(f"acceleration: {chain.n} positive values expected, got {acc.tolist()}")
+    rpy = np.array([_rounded(matrix_rpy(f.ellipsoid.rotation)) for f in fit.links])
+    path = urdf_packages.resolve(str(urdf))
+    return {
+        "name": name or path.stem,
+        "urdf_path": path,
+        "chain": chain,
+        "task_dim": 3,
+        "acc_limit": np.array(_rounded(acc)),
+        "ee_link": ee,
+        "ell_link": np.array([chain.link_index(f.link) for f in fit.links], dtype=int),
+        "ell_origin": np.array([_rounded(f.ellipsoid.center) for f in fit.links]),
+        "ell_radii": np.array([_rounded(f.ellipsoid.radii) for f in fit.links]),
+        "mass": np.array([_mass(f.mass) for f in fit.links]),
+        "ell_rpy": rpy if np.any(rpy != 0.0) else None,
+    }
 
 
 def spec_toml(
@@ -370,7 +437,7 @@ def spec_toml(
             f"origin = {_fmt(e.center)}",
             f"rpy = {_fmt(matrix_rpy(e.rotation))}",
             f"radii = {_fmt(e.radii)}",
-            f"mass = {f.mass:.4g}",
+            f"mass = {_mass(f.mass):.4g}",
         ]
     return "\n".join(lines) + "\n"
 

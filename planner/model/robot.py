@@ -105,6 +105,22 @@ class Robot:
     _ell_moves: np.ndarray = field(init=False, repr=False, compare=False)
     _inv_l2: np.ndarray = field(init=False, repr=False, compare=False)
 
+    @classmethod
+    def from_urdf(cls, urdf: str | Path, **fit: Any) -> Robot:
+        """A robot from its URDF alone, one fitted ellipsoid coordinate per rigid link group:
+        what ``ellipsafe fit-robot URDF`` writes and :func:`load_robot` reads back, without the
+        file (:func:`planner.model.fit.robot_fields`, whose keywords ``fit`` are passed on:
+        ``name``, ``ee_link``, ``acceleration``, ``hold``, ``groups``, ``include_base``,
+        ``use_visual``).
+
+        Raises:
+            SpecError: the URDF or a mesh cannot be read, or a keyword's value is wrong.
+        """
+        # fit.py builds on this module (and on yourdfpy's meshes and SciPy's hull, ~1 s)
+        from planner.model.fit import robot_fields
+
+        return cls(**robot_fields(urdf, **fit))
+
     @property
     def n(self) -> int:
         """Number of joints N_j."""

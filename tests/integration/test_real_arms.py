@@ -321,3 +321,35 @@ def test_fit_robot_cli_on_an_arm_that_is_not_shipped(tmp_path: Path, capsys) -> 
     assert main(["fit-robot", urdf, "--out", str(tmp_path / "y.toml"), "--ee-link", "nope"]) == 2
     assert "unknown link" in capsys.readouterr().err
     assert not (tmp_path / "y.toml").exists()
+
+
+@pytest.mark.parametrize(
+    ("name", "urdf", "fit"),
+    [
+        ("ur5", "package://example-robot-data/robots/ur_description/urdf/ur5_robot.urdf", {}),
+        (
+            "panda",
+            "package://example-robot-data/robots/panda_description/urdf/panda.urdf",
+            {"hold": {"panda_finger_joint1": 0.04}},
+        ),
+    ],
+)
+def test_robot_from_urdf_equals_the_committed_spec(name: str, urdf: str, fit: dict) -> None:
+    """``Robot.from_urdf`` (no file) gives the robot that ``fit-robot``'s committed spec loads
+    as, field for field, and the same forward kinematics."""
+    from app.cli.fit_robot import ACC_PER_VELOCITY as cli_rule
+    from planner.model.fit import ACC_PER_VELOCITY
+
+    assert cli_rule == ACC_PER_VELOCITY  # the help text's rule is the fit's
+    spec = load_robot(name)
+    robot = Robot.from_urdf(urdf, name=name, **fit)
+    assert robot.name == spec.name and robot.urdf_path == spec.urdf_path
+    assert robot.chain.joint_names == spec.chain.joint_names
+    assert robot.chain.held == spec.chain.held
+    assert (robot.ee_link, robot.task_dim) == (spec.ee_link, spec.task_dim)
+    for key in ("acc_limit", "ell_link", "ell_origin", "ell_radii", "mass", "ell_rpy"):
+        assert np.array_equal(getattr(robot, key), getattr(spec, key)), key
+    q = np.random.default_rng(7).uniform(robot.q_lower, robot.q_upper, (20, robot.n))
+    assert np.array_equal(robot.link_state(q, 0 * q).center, spec.link_state(q, 0 * q).center)
+    with pytest.raises(SpecError, match="no_such_link"):
+        Robot.from_urdf(urdf, ee_link="no_such_link", **fit)
