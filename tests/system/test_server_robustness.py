@@ -530,8 +530,17 @@ def test_garbage_over_the_websocket_never_stops_the_server(paced: DemoApp) -> No
         with app.state_lock:
             assert_sane(app)
         assert options(app)[:5] == before[:5]  # no bad value got through
-        assert sum("refused" in m for m in app.messages) >= 3  # the values reached the panel
+        # the values reached the panel (typed numbers settle first: a wait for the messages,
+        # not a fixed time; 1 s was short with the suite on both cores)
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and not (
+            sum("refused" in m for m in app.messages) >= 3
+            and any("drag of" in m for m in app.messages)
+        ):
+            time.sleep(0.1)
+        assert sum("refused" in m for m in app.messages) >= 3, app.messages
         assert any("drag of" in m for m in app.messages)  # and the poses the drag handler
+        assert options(app)[:5] == before[:5]  # still none got through
         # a well-formed change from the client still works
         client.send(_encode("GuiUpdateMessage", uuid=uuids["S_a"], updates={"value": 0.8}))
         deadline = time.monotonic() + 5
