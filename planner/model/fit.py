@@ -333,14 +333,13 @@ def _fmt(values: np.ndarray) -> str:
     return "[" + ", ".join(repr(v) for v in _rounded(values)) + "]"
 
 
-def _mass(value: float) -> float:
+def _mass(value: float) -> float:  # as the spec writes it
     return float(f"{value:.4g}")
 
 
 def default_acceleration(chain: Chain) -> np.ndarray:
     """ACC_PER_VELOCITY × the URDF velocity limits (1 rad/s where a URDF gives none)."""
-    vel = np.where(np.isfinite(chain.velocity), chain.velocity, 1.0)
-    return ACC_PER_VELOCITY * vel
+    return ACC_PER_VELOCITY * np.where(np.isfinite(chain.velocity), chain.velocity, 1.0)
 
 
 def robot_fields(
@@ -354,20 +353,17 @@ def robot_fields(
     include_base: bool = False,
     use_visual: bool = False,
 ) -> dict[str, Any]:
-    """The fields of the :class:`~planner.model.robot.Robot` that ``ellipsafe fit-robot`` would
-    write as a spec, without the file: the same fit, the same rounding (see :func:`fit_robot`;
-    ``Robot.from_urdf`` builds the robot from them).
+    """The fields of the :class:`~planner.model.robot.Robot` (``Robot.from_urdf``) that
+    ``ellipsafe fit-robot`` writes as a spec: the same fit and rounding, without the file.
 
     Args:
         urdf: the URDF (a path or ``package://example-robot-data/...``).
-        name: the robot's name (default: the URDF file's stem).
-        ee_link: the end-effector link (default: :func:`default_ee_link`).
-        acceleration: |q̈| limits per planned joint (default: :func:`default_acceleration`).
+        name, ee_link, acceleration: default the URDF's stem, :func:`default_ee_link` and
+            :func:`default_acceleration`.
         hold, groups, include_base, use_visual: as for :func:`fit_robot`.
 
     Raises:
-        SpecError: as :func:`fit_robot`; an unknown ``ee_link``; ``acceleration`` of the wrong
-            length or not positive.
+        SpecError: as :func:`fit_robot`; an unknown ``ee_link``; a wrong ``acceleration``.
     """
     fit = fit_robot(urdf, hold=hold, groups=groups, include_base=include_base,
                     use_visual=use_visual)  # fmt: skip

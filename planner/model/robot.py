@@ -107,17 +107,8 @@ class Robot:
 
     @classmethod
     def from_urdf(cls, urdf: str | Path, **fit: Any) -> Robot:
-        """A robot from its URDF alone, one fitted ellipsoid coordinate per rigid link group:
-        what ``ellipsafe fit-robot URDF`` writes and :func:`load_robot` reads back, without the
-        file (:func:`planner.model.fit.robot_fields`, whose keywords ``fit`` are passed on:
-        ``name``, ``ee_link``, ``acceleration``, ``hold``, ``groups``, ``include_base``,
-        ``use_visual``).
-
-        Raises:
-            SpecError: the URDF or a mesh cannot be read, or a keyword's value is wrong.
-        """
-        # fit.py builds on this module (and on yourdfpy's meshes and SciPy's hull, ~1 s)
-        from planner.model.fit import robot_fields
+        """What ``ellipsafe fit-robot`` writes, without the file (``fit``: see robot_fields)."""
+        from planner.model.fit import robot_fields  # fit.py builds on this module
 
         return cls(**robot_fields(urdf, **fit))
 
