@@ -16,7 +16,8 @@ import numpy as np
 
 from planner.exceptions import SpecError
 from planner.model import urdf_packages
-from planner.model.kinematics import Chain, jacobian_columns, rpy_matrix, skew
+from planner.model.jacobians import jacobian_columns, skew
+from planner.model.kinematics import Chain, rpy_matrix
 from planner.scenario.paths import ROBOTS_DIR
 from planner.scenario.tomlio import read_toml
 
@@ -169,7 +170,7 @@ class Robot:
 
         Internally the Jacobian columns of all P = N_e + 3 points are held joint-major,
         (..., n, 3, P), so that J = Z_k x_p − z_k × o_k (Z_k the skew matrix of z_k), the
-        suffix sums S_k and ∂ẋ/∂q of :func:`~planner.model.kinematics.velocity_columns` are single
+        suffix sums S_k and ∂ẋ/∂q of :func:`~planner.model.jacobians.velocity_columns` are single
         matrix products over all points.
         """
         chain, m, ne, n = self.chain, self.task_dim, self.n_ell, self.n

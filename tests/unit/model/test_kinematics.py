@@ -207,7 +207,7 @@ def test_batched_equals_single(robot: Robot, shape: tuple[int, ...]) -> None:
 
 def test_shared_kinematics_and_free_functions(robot: Robot) -> None:
     """Robot.kinematics (one FK pass) equals link_state + end_effector; the free functions agree."""
-    from planner.model.kinematics import point_jacobian, velocity_jacobian_dq
+    from planner.model.jacobians import point_jacobian, velocity_jacobian_dq
 
     rng = np.random.default_rng(7)
     q = random_q(robot, rng, (5,))
