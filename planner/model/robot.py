@@ -96,8 +96,7 @@ class Robot:
     ell_origin: np.ndarray
     ell_radii: np.ndarray
     mass: np.ndarray
-    ell_rpy: np.ndarray | None = None
-    # Caches derived from the fields (set in __post_init__, not part of the constructor).
+    ell_rpy: np.ndarray | None = None  # (below: caches set in __post_init__, not init args)
     _pose_frame: np.ndarray = field(init=False, repr=False, compare=False)
     _pose_on_base: bool = field(init=False, repr=False, compare=False)
     _pose_offset: np.ndarray = field(init=False, repr=False, compare=False)
