@@ -74,7 +74,9 @@ ACTIVE_DUAL = 1e-6  # a row is active when its dual exceeds this (relative to th
 # therefore solves with the coupled rows whose slack at a reference point (OSQP's last iterate
 # of this solve, else the last solution) is at most BACKUP_SLACK (rows are normalised by their
 # gradient, so this is ≈ rad), checks every row it left out on the solution and, if any is
-# violated by more than BACKUP_ROW_TOL, adds those and solves again; after BACKUP_ROUNDS
+# violated by more than BACKUP_ROW_TOL, adds every left-out row within BACKUP_SLACK of binding
+# there (the violated ones among them) and solves again (adding the violated rows alone took
+# 95 rounds for 38 backups on itri_hrc at N = 96 QPS, this 73 for 34); after BACKUP_ROUNDS
 # selections it solves with all rows. A relaxation whose optimum satisfies all rows is optimal
 # for the full problem, and an infeasible relaxation proves the full problem infeasible.
 # Measured on 199 consecutive Clarabel QPs of itri_rrc QP (slack at the previous solution):
@@ -388,10 +390,12 @@ class CompiledOSQP:
             if keep.all() or status not in _USABLE:
                 break  # the full problem, or infeasible / out of time with fewer rows
             out = self._coupled[~keep[self._coupled]]
-            violated = out[A_rows[out] @ x - upper[out] > BACKUP_ROW_TOL]
-            if not len(violated):
+            slack_out = upper[out] - A_rows[out] @ x
+            if not np.any(slack_out < -BACKUP_ROW_TOL):
                 break
-            keep[violated] = True
+            # a violated row joins with every left-out row almost active at this solution
+            # (slack ≤ BACKUP_SLACK, as the first selection): fewer rounds than the violated alone
+            keep[out[slack_out <= BACKUP_SLACK]] = True
         y = np.zeros(self._n_rows)
         y[rows] = z
         return status, x, y

@@ -401,6 +401,49 @@ def test_the_backup_needs_more_rounds_when_binding_rows_were_left_out() -> None:
     assert np.min(np.abs(A @ x - upper)[compiled._coupled]) < 1e-6  # a safety row binds
 
 
+def test_a_further_round_adds_every_almost_active_row_left_out(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """When a left-out row is violated, the next round takes every left-out row whose slack at
+    that solution is at most BACKUP_SLACK, the violated ones and those about to be (one round
+    per violated row otherwise: on itri_hrc at N = 96 QPS, 95 rounds for 38 backups before)."""
+    import planner.optimization.backend as qp_module
+
+    qp = _filled(np.random.default_rng(8))
+    G = np.zeros((N, CAP, 2 * n))
+    for j in range(2):  # |q̇_1|, |q̇_2| ≤ 0.3 at every step: slack 0.3 at z = 0
+        G[:, 2 * j, n + j] = 1.0
+        G[:, 2 * j + 1, n + j] = -1.0
+    h = np.full((N, CAP), PAD_RHS)
+    h[:, :4] = 0.3
+    qp.set_safety_rows(G, h)
+    qp.params["a_pe"].value = np.array([20.0, 0.0, 0.0])
+    qp.compile()
+    compiled = qp._compiled
+    P, q, A, _, upper = compiled.problem_data()
+    seen: list[tuple[int, np.ndarray]] = []  # (rows, solution) of each round
+    real = compiled._clarabel_rows
+
+    def record(P_: object, q_: object, A_rows: sp.csc_matrix, b: np.ndarray, t: object) -> object:
+        result = real(P_, q_, A_rows, b, t)  # type: ignore[arg-type]
+        assert result is not None
+        seen.append((A_rows.shape[0], result[1]))
+        return result
+
+    monkeypatch.setattr(compiled, "_clarabel_rows", record)
+    reference = np.zeros(A.shape[1])
+    status, x, _ = compiled._clarabel(P, q, A, upper, None, reference)
+    assert status == "optimal" and len(seen) >= 2
+    coupled = compiled._coupled
+    out = coupled[upper[coupled] - A[coupled] @ reference > qp_module.BACKUP_SLACK]  # round 1
+    slack = upper[out] - A[out] @ seen[0][1]
+    violated = np.sum(slack < -qp_module.BACKUP_ROW_TOL)
+    near = np.sum((slack >= -qp_module.BACKUP_ROW_TOL) & (slack <= qp_module.BACKUP_SLACK))
+    assert violated and near  # the case this test is about
+    assert seen[1][0] - seen[0][0] == violated + near
+    np.testing.assert_allclose(x, compiled._clarabel(P, q, A, upper, None)[1], atol=1e-4)
+
+
 def test_an_infeasible_selection_proves_the_problem_infeasible() -> None:
     """Rows kept by the selection that contradict the bounds: infeasible, no more rounds."""
     qp = _filled(np.random.default_rng(9))
