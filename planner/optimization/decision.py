@@ -185,7 +185,8 @@ class DecisionMaker(QPSSelection, Fallback):
                 best = (z, u, worst, g)
             if worst <= S_a + cfg.violation_tol:
                 break
-            violated = g > S_a
+            # the verified steps' violations (a soft tail, hard_steps < N, is not verified)
+            violated = (g > S_a) & (np.arange(cfg.N) < self._hard_steps())[:, None]
             if cfg.formulation == "qps":
                 left_out_only = not np.any(violated & self._selection_mask())
                 self._select_from(g, union=True)  # the violated and almost active rows join

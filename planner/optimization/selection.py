@@ -33,6 +33,16 @@ class QPSSelection(LinearizedQP):
         counts = [len(rows) for rows in self._selected]
         ks = np.repeat(np.arange(N), counts)
         rs = np.concatenate(self._selected).astype(int) if ks.size else np.zeros(0, int)
+        momentum = rs >= P
+        if self._hard_steps() < N and ks.size:  # a soft tail (docs/scaling.md): guidance only;
+            # each of its steps keeps at most the block's rows of each kind, those nearest to
+            # binding at z_lin, so that the tail never grows (rebuilds) the block
+            group = 2 * ks + momentum
+            by = np.lexsort((bound[ks, rs] - self._margin[ks, rs] - c[ks, rs], group))
+            rank = np.arange(len(by)) - np.searchsorted(group[by], group[by])
+            limit = np.where(momentum[by], self._capacity[1], self._capacity[0])
+            kept = by[(ks[by] < self._hard_steps()) | (rank < limit)]
+            ks, rs = ks[kept], rs[kept]
         order = np.lexsort((rs, ks))  # by step, then row: distance rows before momentum rows
         ks, rs = ks[order], rs[order]
         momentum = rs >= P

@@ -418,3 +418,84 @@ def test_a_reset_run_repeats_a_fresh_run(name: str, formulation: str) -> None:
     states(sim)
     sim.reset()
     np.testing.assert_array_equal(states(sim), states(Simulation(scenario, options)))
+
+
+def test_a_soft_tail_keeps_its_rows_nearest_to_binding_within_the_block() -> None:
+    """With a soft tail (hard_steps < N) a tail step selected beyond the QPS block's capacity
+    keeps, of each kind, the capacity's rows of smallest slack at z_lin (brute force) and does
+    not grow the block; every selected row of a verified step stays."""
+    from app.bench.scaling import with_horizon
+    from planner.optimization.problem import PAD_RHS
+
+    scenario = with_horizon(load_scenario("two_link_hrc"), 24)
+    sim = Simulation(scenario, RunOptions(prediction="point", formulation="qps"))
+    dm: DecisionMaker = sim.decision
+    N, hard, P, n = dm.config.N, dm._hard_steps(), dm.n_pairs, dm.robot.n
+    cap_d, cap_m = dm._capacity
+    assert hard < N and max(cap_d, cap_m) + 2 < P
+    rng = np.random.default_rng(3)
+    c = rng.uniform(0.0, 1.0, size=(N, 2 * P))  # distinct values: distinct slacks 1 − c
+    grad = rng.normal(size=(N, 2 * P, 2 * n))
+    grad[:, :P, n:] = 0.0  # distance rows act on q alone
+    grad /= np.linalg.norm(grad, axis=-1, keepdims=True)  # unit rows: h = the slack at z = 0
+    z_lin = np.zeros((N, 2 * n))
+    few = min(cap_d, cap_m) - 1  # rows per kind selected at a verified step; a tail step: all
+    verified = np.concatenate([np.arange(few), P + np.arange(few)])
+    dm._selected = [np.arange(2 * P) if k >= hard else verified for k in range(N)]
+    captured: dict[str, np.ndarray] = {}
+    real = dm.qp.set_safety_rows
+
+    def capture(G: np.ndarray, h: np.ndarray, b: np.ndarray | None = None) -> None:
+        captured["h"] = h
+        real(G, h, b)
+
+    dm.qp.set_safety_rows = capture  # type: ignore[method-assign]
+    n_rows = dm._fill_safety(c, grad, np.ones((N, 2 * P)), z_lin)
+    assert dm.rebuilds == 0 and dm._capacity == (cap_d, cap_m)
+    assert n_rows == hard * 2 * few + (N - hard) * (cap_d + cap_m)
+    h, slack = captured["h"], 1.0 - c
+    for k in range(N):
+        kinds = ((h[k, :cap_d], slice(0, P), cap_d), (h[k, cap_d:], slice(P, 2 * P), cap_m))
+        for block, rows, size in kinds:
+            written = np.sort(block[block != PAD_RHS])
+            expected = slack[k, rows][:few] if k < hard else np.sort(slack[k, rows])[:size]
+            np.testing.assert_allclose(written, np.sort(expected), atol=1e-12)
+
+
+def test_a_soft_tail_gets_no_back_off_from_the_verification(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Only the verified steps are backed off when a plan fails its verification: a violated
+    row of the soft tail (hard_steps < N, guidance only) keeps its zero back-off, a violated
+    row of a verified step gets one."""
+    from app.bench.scaling import with_horizon
+
+    scenario = with_horizon(load_scenario("two_link_hrc"), 24)
+    sim = Simulation(scenario, RunOptions(prediction="point", formulation="qp"))
+    dm: DecisionMaker = sim.decision
+    hard, S_a = dm._hard_steps(), dm.config.safety.S_a
+    real_candidate = dm._candidate
+
+    def candidate(z0, u, pred):  # type: ignore[no-untyped-def]
+        z, u_ok, _, g = real_candidate(z0, u, pred)
+        g = g.copy()
+        g[hard - 1, 0] = g[hard, 0] = g[-1, 1] = S_a + 0.5  # one verified, two tail rows
+        return z, u_ok, S_a + 0.5, g
+
+    monkeypatch.setattr(dm, "_candidate", candidate)
+    margins: list[np.ndarray] = []
+    real_values = dm._safety_rows_values
+
+    def values(z, pred):  # type: ignore[no-untyped-def]
+        out = real_values(z, pred)
+        c, grad, bound = (np.array(a, copy=True) for a in out)
+        c[hard - 1, 0] = c[hard, 0] = c[-1, 1] = bound[hard - 1, 0] + 0.5  # their excess
+        margins.append(dm._margin.copy())
+        return c, grad, bound
+
+    monkeypatch.setattr(dm, "_safety_rows_values", values)
+    for _ in range(dm.config.Tc):
+        sim.step()
+    assert margins  # the verification failed and backed off
+    assert dm._margin[hard - 1, 0] > 0.0
+    assert dm._margin[hard, 0] == 0.0 and dm._margin[-1, 1] == 0.0
