@@ -16,7 +16,8 @@ and Clarabel backup solves per replan, verification passes, the size of the QP (
 and non-zeros of OSQP's A), the time to build the planner (two CVXPY problems, the QP and its
 soft twin, each canonicalised), the peak memory that build and the first replan add (a second
 build in a forked child: its peak RSS over its RSS at the fork) and the bench process's peak RSS
-after the run (monotone over the whole bench), fallbacks and the largest ground-truth SI.
+after the run (monotone over the whole bench), fallbacks, the largest ground-truth SI and the
+steps over S_a, silent and agent-caused (:func:`planner.run_log.summarize`).
 A log–log plot of the mean replan time against N and against the safety rows, with the
 least-squares slopes, goes to the output folder with the table (scaling.md, .csv, .json).
 """
@@ -39,8 +40,10 @@ from app.bench.config import MAX_AGENTS, ScalingConfig
 from app.bench.timing import SolverTimer, machine_info
 from planner import RunOptions, Simulation, load_scenario
 from planner.agents.human import FreeEllipsoids, HumanAgents
+from planner.agents.prediction_set import PERSON_MAX_ACCELERATION, PERSON_MAX_SPEED
 from planner.agents.world import Keyframes
 from planner.exceptions import EllipsafeError
+from planner.run_log import summarize
 from planner.scenario.reader import N_RANGE
 
 # Moving spheres (agent series): centres in a box beside the ITRI arm, on the worker's side,
@@ -48,7 +51,8 @@ from planner.scenario.reader import N_RANGE
 SPHERE_BOX = (np.array([0.6, -0.6, -0.2]), np.array([1.1, 0.7, 0.6]))  # m
 SPHERE_RADII = (0.04, 0.09)  # m
 SPHERE_WAYPOINTS = 4
-SPHERE_SEGMENT_S = (1.0, 2.0)  # duration of one segment (s)
+SPHERE_SEGMENT_S = (1.0, 2.0)  # duration of one segment (s), at least what the bounds allow
+SPHERE_BOUND_SHARE = 0.98  # of the declared bounds the spheres' peaks use (sampling: a hair in)
 
 
 @dataclass
@@ -83,6 +87,8 @@ class ScalingCase:
     fallbacks: int
     errors: int
     max_si: float
+    silent_steps: int  # ground-truth SI over S_a that the planner did not see coming
+    agent_caused_steps: int  # ... that an agent caused (planner.run_log.summarize)
     S_a: float
     budget_ms: float
 
@@ -114,7 +120,11 @@ def sphere_agents(n: int, seed: int, dt: float) -> Any:
 
     Each sphere has a radius in SPHERE_RADII and visits SPHERE_WAYPOINTS points drawn uniformly
     in SPHERE_BOX, each segment lasting a time drawn from SPHERE_SEGMENT_S (minimum jerk, at
-    rest at every waypoint; at rest after the last).
+    rest at every waypoint; at rest after the last), lengthened where needed so that the
+    sphere keeps within a person's declared bounds (PERSON_MAX_SPEED, PERSON_MAX_ACCELERATION,
+    the scenario's defaults): a minimum-jerk segment of length d and duration T peaks at
+    1.875 d/T and 5.774 d/T² (10/√3). Otherwise the bench's own agents would move faster than
+    the prediction set allows, and their violations would be the bench's, not the planner's.
     """
     if not 1 <= n <= MAX_AGENTS:
         raise ValueError(f"the agent count must lie in [1, {MAX_AGENTS}], got {n}")
@@ -124,6 +134,12 @@ def sphere_agents(n: int, seed: int, dt: float) -> Any:
     radii = rng.uniform(*SPHERE_RADII, size=count)[:n]
     points = rng.uniform(lo, hi, size=(count, SPHERE_WAYPOINTS, 3))[:n]
     seg = rng.uniform(*SPHERE_SEGMENT_S, size=(count, SPHERE_WAYPOINTS - 1))[:n]
+    d = np.linalg.norm(np.diff(points, axis=1), axis=-1)  # (n, waypoints − 1)
+    v_max, a_max = (
+        SPHERE_BOUND_SHARE * PERSON_MAX_SPEED,
+        SPHERE_BOUND_SHARE * PERSON_MAX_ACCELERATION,
+    )
+    seg = np.maximum(seg, np.maximum(1.875 * d / v_max, np.sqrt(10 / np.sqrt(3) * d / a_max)))
     times = np.concatenate([np.zeros((n, 1)), np.cumsum(seg, axis=1)], axis=1)
     paths = tuple(Keyframes(times[i], points[i]) for i in range(n))
     motion = FreeEllipsoids(
@@ -216,6 +232,7 @@ def run_scaling_case(
     compiled = sim.decision.qp._compiled
     P, _, A, _, _ = compiled.problem_data()
     robot = scenario.robot
+    summary = summarize(sim.log, scenario.dt, float(sim.config.safety.S_a))
     return ScalingCase(
         series=series,
         formulation=formulation,
@@ -245,6 +262,8 @@ def run_scaling_case(
         fallbacks=int(sum(r["fallback"] is not None for r in replans)),
         errors=int(sum(str(r["status"]).startswith("error") for r in replans)),
         max_si=float(max((s.si for s in sim.log.steps), default=0.0)),
+        silent_steps=int(summary["silent_violations"]),
+        agent_caused_steps=int(summary["agent_caused_violations"]),
         S_a=float(sim.config.safety.S_a),
         budget_ms=1e3 * scenario.Tc * scenario.dt,
     )

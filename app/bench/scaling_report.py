@@ -59,7 +59,7 @@ HEADER = (
     "series", "form.", "N", "ellipsoids", "safety rows (max)", "OSQP vars / rows / nnz A",
     "build ms", "build peak MB", "RSS MB", "first ms", "mean ms", "×base", "p99 ms",
     "p99 / T_c·Δt", "CPU ms", "linearize ms", "solver ms", "OSQP iters", "Clarabel solves",
-    "passes", "steps", "fallbacks", "max SI",
+    "passes", "steps", "fallbacks", "max SI", "steps over S_a: silent / agent",
 )  # fmt: skip
 
 
@@ -81,6 +81,7 @@ def table_rows(report: ScalingReport) -> list[list[str]]:
                         _fmt(c.solver_ms), _fmt(c.osqp_iters, 0), str(c.clarabel_solves),
                         _fmt(c.passes), f"{c.n_steps}" + (" (goal)" if c.reached_goal else ""),
                         str(c.fallbacks), _fmt(c.max_si, 3),
+                        f"{c.silent_steps} / {c.agent_caused_steps}",
                     ]
                 )  # fmt: skip
     return rows

@@ -41,6 +41,7 @@ def test_every_case_ran_with_its_size(report: scaling.ScalingReport) -> None:
         assert c.n_steps == 4 and c.n_replans == 2  # T_c = 3: replans at steps 0 and 3
         assert c.fallbacks == 0 and c.errors == 0
         assert 0 < c.max_si < c.S_a
+        assert c.silent_steps == c.agent_caused_steps == 0
         assert c.mean_ms > 0 and c.p99_ms >= c.mean_ms and c.build_ms > 0
         assert c.osqp_iters >= 1 and c.passes >= 1
         assert c.build_peak_mb is None or c.build_peak_mb >= 0
@@ -84,6 +85,23 @@ def test_spheres_are_seeded_prefixes_inside_their_box() -> None:
     np.testing.assert_allclose(vb, fd, atol=1e-5)
     with pytest.raises(ValueError):
         scaling.sphere_agents(0, seed=0, dt=0.01)
+
+
+def test_spheres_keep_within_a_persons_declared_bounds() -> None:
+    """Speed and acceleration of every sphere (dense central differences of the centres) stay
+    within the declared defaults, which the itri_hrc variant of the agent series declares."""
+    from planner.agents.prediction_set import PERSON_MAX_ACCELERATION, PERSON_MAX_SPEED
+
+    spheres = scaling.sphere_agents(scaling.MAX_AGENTS, seed=0, dt=0.01)
+    t, h = np.linspace(0.0, 12.0, 24001), 1e-4
+    centres = spheres.pose(t)[0]
+    v = (spheres.pose(t + h)[0] - spheres.pose(t - h)[0]) / (2 * h)
+    a = (spheres.pose(t + h)[0] - 2 * centres + spheres.pose(t - h)[0]) / h**2
+    assert np.linalg.norm(v, axis=-1).max() <= PERSON_MAX_SPEED
+    assert np.linalg.norm(a, axis=-1).max() <= PERSON_MAX_ACCELERATION + 1e-3
+    assert np.linalg.norm(v, axis=-1).max() > 0.5 * PERSON_MAX_SPEED  # they do move fast
+    variant = scaling.with_spheres(load_scenario("itri_hrc"), 40, seed=0)
+    np.testing.assert_array_equal(variant.agent_bounds.max_speed, PERSON_MAX_SPEED)
 
 
 def test_loglog_slope_recovers_a_power_law() -> None:
