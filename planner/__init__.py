@@ -11,12 +11,18 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from planner.agents.estimators import AgentPrediction, JointSpaceEstimator, TaskSpaceEstimator
+    from planner.agents.estimators import (
+        AgentMeasurement,
+        AgentPrediction,
+        Estimator,
+        JointSpaceEstimator,
+        TaskSpaceEstimator,
+    )
     from planner.agents.prediction_set import MotionBounds
     from planner.agents.world import AgentModel, AgentSnapshot, ellipsoid_matrices, rotation_2d
     from planner.exceptions import EllipsafeError, SpecError
     from planner.model.robot import Robot, load_robot
-    from planner.optimization.config import Goal, PlannerConfig, ReplanResult
+    from planner.optimization.config import Goal, Planner, PlannerConfig, ReplanResult
     from planner.optimization.decision import DecisionMaker
     from planner.optimization.problem import QPWeights
     from planner.run_log import RunLog, summarize
@@ -26,11 +32,14 @@ if TYPE_CHECKING:
 
 #: public name -> the module that defines it (the same names as ``__all__``)
 _WHERE = {
+    "AgentMeasurement": "planner.agents.estimators",
     "AgentPrediction": "planner.agents.estimators",
+    "Estimator": "planner.agents.estimators",
     "JointSpaceEstimator": "planner.agents.estimators",
     "TaskSpaceEstimator": "planner.agents.estimators",
     "DecisionMaker": "planner.optimization.decision",
     "Goal": "planner.optimization.config",
+    "Planner": "planner.optimization.config",
     "PlannerConfig": "planner.optimization.config",
     "ReplanResult": "planner.optimization.config",
     "EllipsafeError": "planner.exceptions",
@@ -56,14 +65,17 @@ _WHERE = {
 }
 
 __all__ = [
+    "AgentMeasurement",
     "AgentModel",
     "AgentPrediction",
     "AgentSnapshot",
     "DecisionMaker",
     "EllipsafeError",
+    "Estimator",
     "Goal",
     "JointSpaceEstimator",
     "MotionBounds",
+    "Planner",
     "PlannerConfig",
     "QPWeights",
     "ReplanResult",

@@ -17,14 +17,21 @@ from typing import Any
 import numpy as np
 
 from planner.agents.bounds_check import BoundsMonitor
-from planner.agents.estimators import AgentPrediction, JointSpaceEstimator, TaskSpaceEstimator
+from planner.agents.estimators import (
+    AgentMeasurement,
+    AgentPrediction,
+    Estimator,
+    JointSpaceEstimator,
+    TaskSpaceEstimator,
+)
 from planner.agents.set_estimators import JointSpaceSetEstimator, TaskSpaceSetEstimator
 from planner.agents.set_margin import inside_set
 from planner.agents.world import as_master
 from planner.exceptions import SpecError
 from planner.model.ik import solve_ik
-from planner.optimization.config import Goal, PlannerConfig, ReplanResult
+from planner.optimization.config import Goal, Planner, PlannerConfig, ReplanResult
 from planner.optimization.decision import DecisionMaker
+from planner.optimization.fallback import brake_inputs
 from planner.optimization.problem import QPWeights
 from planner.optimization.verification import rollout
 from planner.run_log import BLOCKED_SI_FRACTION, GOAL_TOL, REST_TOL, RunLog, StepRecord
@@ -103,8 +110,8 @@ def planner_config(scenario: Scenario, options: RunOptions) -> PlannerConfig:
     )
 
 
-def make_decision_maker(scenario: Scenario, config: PlannerConfig) -> Any:
-    """The decision-making block for the chosen formulation."""
+def make_decision_maker(scenario: Scenario, config: PlannerConfig) -> Planner:
+    """The decision-making block for the chosen formulation (QP / QPS or NLP)."""
     goal = Goal(scenario.goal_pos, scenario.goal_normal, scenario.goal_sliding, scenario.q_goal)
     if config.formulation == "nlp":
         from planner.optimization.nlp import NLPDecisionMaker
@@ -134,7 +141,7 @@ class Simulation:
         self.sensor = sensor
         self.robot = scenario.robot
         self.config = planner_config(scenario, self.options)
-        self.decision = make_decision_maker(scenario, self.config)
+        self.decision: Planner = make_decision_maker(scenario, self.config)
         self.reset()
 
     # -- state --------------------------------------------------------------------------------
@@ -150,10 +157,9 @@ class Simulation:
         self.log = RunLog()
         self.prediction: AgentPrediction | None = None
         self.measured: np.ndarray | None = None
-        self.estimator: Any = self._make_estimator()
-        self.decision.reset()
-        if getattr(self.decision, "goal", None) is not None:  # a stall's own goal configuration
-            self.decision.goal = dataclasses.replace(self.decision.goal, q=self.scenario.q_goal)
+        self.estimator: Estimator = self._make_estimator()
+        self.decision.reset()  # and a stall's own goal configuration back to the stored one
+        self.decision.goal = dataclasses.replace(self.decision.goal, q=self.scenario.q_goal)
         self.monitor = BoundsMonitor(self.scenario)
         self._prime_set_estimator()
 
@@ -167,7 +173,7 @@ class Simulation:
             return dataclasses.replace(options, prediction=self.default_prediction())
         return options
 
-    def _make_estimator(self) -> Any:
+    def _make_estimator(self) -> Estimator:
         """The estimation block of this simulation (exact sensing here; noise in subclasses)."""
         return self.exact_estimator()
 
@@ -175,14 +181,14 @@ class Simulation:
         """A set estimator first measures the agents one sensor period before the start (the
         sensor runs before the robot moves): without a velocity the set is every velocity up to
         v_max and the first replan could only brake."""
-        est, agents, Tc = self.estimator, self.scenario.agents, self.scenario.Tc
+        est, agents, Tc, N = self.estimator, self.scenario.agents, self.scenario.Tc, self.config.N
         if isinstance(est, TaskSpaceSetEstimator):
             snap = agents.snapshot(-Tc)
-            est.predict(snap.centers, snap.matrices, self.config.N, agents.rotations(-Tc))
+            est.predict(AgentMeasurement(snap.centers, snap.matrices, agents.rotations(-Tc)), N)
         elif isinstance(est, JointSpaceSetEstimator):
-            est.predict(as_master(agents).joint_position(-Tc), self.config.N)
+            est.predict(AgentMeasurement(q=as_master(agents).joint_position(-Tc)), N)
 
-    def exact_estimator(self) -> Any:
+    def exact_estimator(self) -> Estimator:
         """The estimation block for exact sensing: the predictor ``options.estimator`` of the
         agent centres (4.1)–(4.3) or of the master's joints (4.4)–(4.5)."""
         agents, sc = self.scenario.agents, self.scenario
@@ -232,9 +238,8 @@ class Simulation:
             self.estimator = estimator
             if self.step_index == 0:  # later the past is not asked for: the first replan
                 self._prime_set_estimator()  # covers every velocity within the bounds
-        attract = getattr(self.decision, "attract_joint_goal", None)
-        if self.log.stall.joint_goal_step is not None and attract is not None:
-            attract(True)  # the attraction this run switched on stays on
+        if self.log.stall.joint_goal_step is not None:
+            self.decision.attract_joint_goal(True)  # the attraction this run switched on stays on
 
     @property
     def prediction_kind(self) -> str:
@@ -257,15 +262,15 @@ class Simulation:
             if self.sensor is not None:
                 q_m = self.sensor(self.step_index, q_m)
             self.measured = None
-            return self.estimator.predict(q_m, N)
+            return self.estimator.predict(AgentMeasurement(q=q_m), N)
         centers = snapshot.centers
         if self.sensor is not None:
             centers = self.sensor(self.step_index, snapshot)
         self.measured = centers
-        if getattr(self.estimator, "wants_rotations", False):  # a tracker's bone frames too
+        rotations = None
+        if self.estimator.wants_rotations:  # a tracker's bone frames too
             rotations = axes_of(snapshot, agents, self.step_index)
-            return self.estimator.predict(centers, snapshot.matrices, N, rotations)
-        return self.estimator.predict(centers, snapshot.matrices, N)
+        return self.estimator.predict(AgentMeasurement(centers, snapshot.matrices, rotations), N)
 
     def _replan(self, snapshot: Any) -> None:
         self.prediction = self._measure_and_predict(snapshot)
@@ -290,8 +295,6 @@ class Simulation:
         )
 
     def _emergency(self, exc: Exception) -> ReplanResult:
-        from planner.optimization.fallback import brake_inputs
-
         n = self.robot.n
         u = brake_inputs(self.z[n:], self.robot.acc_limit, self.config.dt, self.config.N)
         z = rollout(self.z, u, self.config.dt)
@@ -400,10 +403,9 @@ class Simulation:
             # an agent that came near once kept every later stall "blocked")
             mon.restart(k, dist, qdist)
             return
-        attract = getattr(self.decision, "attract_joint_goal", None)
-        if mon.joint_goal_step is None and attract is not None:
+        if mon.joint_goal_step is None:
             self._goal_configuration_nearby()
-        if mon.joint_goal_step is None and attract is not None and attract(True):
+        if mon.joint_goal_step is None and self.decision.attract_joint_goal(True):
             mon.joint_goal_step = k
         else:
             mon.stuck_step = k  # the latest stall

@@ -13,7 +13,7 @@ import numpy as np
 
 from app.bench.cases import Capture
 from app.bench.timing import SolverTimer
-from planner import RunOptions, SafetyParams, evaluate, load_scenario
+from planner import DecisionMaker, RunOptions, SafetyParams, evaluate, load_scenario
 from planner.safety.index import numerical_gradients
 from planner.simulation import make_decision_maker, planner_config
 
@@ -71,6 +71,7 @@ def bench_overhead(cap: Capture, reps: int) -> dict[str, Any]:
     scenario = load_scenario(cap.scenario)
     cfg = planner_config(scenario, RunOptions(formulation=cap.formulation))
     decision = make_decision_maker(scenario, cfg)  # a fresh QP, built as the planner builds it
+    assert isinstance(decision, DecisionMaker)  # captures are of the QP formulations
     same_shape = (decision.qp.capacity, decision.qp.q_only) == (cap.capacity, cap.q_only)
     qp = decision.qp if same_shape else decision._build(cap.q_only, cap.capacity - cap.q_only)
     by_name = {p.name(): p for p in qp.problem.parameters()}
@@ -84,17 +85,18 @@ def bench_overhead(cap: Capture, reps: int) -> dict[str, Any]:
     qp.solve(fast=False)  # CVXPY's own compile, not timed
     compiled = qp._compiled
     assert compiled is not None and compiled.solver is not None
+    solver = compiled.solver  # set up once, never replaced
     t_plain = _median_ms(lambda: qp.solve(fast=False), max(reps // 10, 3), warmup=1)
     # after those warm-started repetitions CVXPY's own OSQP has converged too (a cold solve may
     # stop at the iteration budget, where the fast path hands over to Clarabel)
     u_plain = None if qp.u.value is None else np.array(qp.u.value)
     t_fast = _median_ms(lambda: qp.solve(fast=True), reps)
-    t_bare = _median_ms(lambda: compiled.solver.solve(raise_error=False), reps)
-    warm = compiled.solver.solve(raise_error=False)
+    t_bare = _median_ms(lambda: solver.solve(raise_error=False), reps)
+    warm = solver.solve(raise_error=False)
     t_data = _median_ms(compiled.problem_data, reps)
     _, q, A, lower, upper = compiled.problem_data()
     t_update = _median_ms(
-        lambda: compiled.solver.update(q=q, l=lower, u=upper, Ax=A.data), max(reps // 2, 3)
+        lambda: solver.update(q=q, l=lower, u=upper, Ax=A.data), max(reps // 2, 3)
     )
     same = (
         float(np.abs(u_fast - u_plain).max())

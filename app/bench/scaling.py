@@ -37,7 +37,7 @@ import numpy as np
 
 from app.bench.config import MAX_AGENTS, ScalingConfig
 from app.bench.timing import SolverTimer, machine_info
-from planner import RunOptions, Simulation, load_scenario
+from planner import DecisionMaker, RunOptions, Simulation, load_scenario
 from planner.agents.human import FreeEllipsoids, HumanAgents
 from planner.agents.world import Keyframes
 from planner.exceptions import EllipsafeError
@@ -213,7 +213,10 @@ def run_scaling_case(
     timed = slice(1, None) if len(replans) > 1 else slice(None)
     times = 1e3 * np.array([r["time_s"] for r in replans[timed]])
     lin = 1e3 * np.array([r["linearize_s"] for r in replans[timed]])
-    compiled = sim.decision.qp._compiled
+    decision = sim.decision
+    assert isinstance(decision, DecisionMaker)  # the scaling bench runs QP and QPS only
+    compiled = decision.qp._compiled
+    assert compiled is not None  # compiled at build time
     P, _, A, _, _ = compiled.problem_data()
     robot = scenario.robot
     return ScalingCase(

@@ -13,8 +13,70 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
+
+
+@dataclass(frozen=True)
+class AgentMeasurement:
+    """One sensor reading of the agents, taken every T_c control steps (section 4.2).
+
+    People and other free ellipsoids are measured in task space: their centres x_oi(k), from
+    which (4.1) estimates the velocity and (4.2) extrapolates, their matrices P_i(k), kept over
+    the horizon by (4.3), and, where an estimator asks for them, their axes. A master robot is
+    measured in joint space: q_m(k), from which (4.4) estimates q̇_m and (4.5) extrapolates; its
+    ellipsoids follow through forward kinematics. Give ``centers`` and ``matrices`` (with
+    optional ``rotations``) or ``q``, not both.
+
+    Attributes:
+        centers: x_oi(k), the measured agent centres (N_o, m) (with the sensor's noise, if any),
+            or None for a master robot.
+        matrices: P_i(k), the agent matrices (N_o, m, m), or None for a master robot.
+        rotations: R_i(k), the agent ellipsoids' axes (N_o, m, m) (a tracker's bone frames), or
+            None when unknown or not asked for (:attr:`Estimator.wants_rotations`).
+        q: q_m(k), the master robot's joint positions (n,), or None for free ellipsoids.
+
+    Raises:
+        ValueError: neither or both of (``centers``, ``matrices``) and ``q`` given.
+    """
+
+    centers: np.ndarray | None = None
+    matrices: np.ndarray | None = None
+    rotations: np.ndarray | None = None
+    q: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        task = self.centers is not None and self.matrices is not None
+        partial = (self.centers is None) != (self.matrices is None)
+        if partial or task == (self.q is not None):
+            raise ValueError("a measurement holds centers and matrices, or q")
+
+    def task_space(self) -> tuple[np.ndarray, np.ndarray]:
+        """(x_oi(k), P_i(k)) of a task-space measurement.
+
+        Returns:
+            The centres (N_o, m) and matrices (N_o, m, m).
+
+        Raises:
+            ValueError: a joint-space measurement (of a master robot).
+        """
+        if self.centers is None or self.matrices is None:
+            raise ValueError("a joint-space measurement has no centers: use q")
+        return self.centers, self.matrices
+
+    def joints(self) -> np.ndarray:
+        """q_m(k) of a joint-space measurement.
+
+        Returns:
+            The master's joint positions (n,).
+
+        Raises:
+            ValueError: a task-space measurement (of free ellipsoids).
+        """
+        if self.q is None:
+            raise ValueError("a task-space measurement has no joint positions: use centers")
+        return self.q
 
 
 @dataclass(frozen=True)
@@ -89,6 +151,35 @@ class AgentPrediction:
         return self.matrices if self.chance_matrices is None else self.chance_matrices
 
 
+class Estimator(Protocol):
+    """The estimation block (section 4.2): a measurement every T_c steps in, the predicted
+    agents over the horizon out.
+
+    Attributes:
+        wants_rotations: whether :meth:`predict` uses the measured axes
+            (:attr:`AgentMeasurement.rotations`); the simulation measures them only then.
+    """
+
+    wants_rotations: bool
+
+    def reset(self) -> None:
+        """Forget every earlier measurement (the next one starts afresh)."""
+        ...
+
+    def predict(self, measurement: AgentMeasurement, N: int) -> AgentPrediction:
+        """Take this replan's measurement and predict the agents l = 1..N steps ahead.
+
+        Args:
+            measurement: the sensor reading of this replan, x_oi(k) and P_i(k) for free
+                ellipsoids (4.1)–(4.3) or q_m(k) for a master robot (4.4)–(4.5).
+            N: planning horizon.
+
+        Returns:
+            The predicted centres, matrices and velocities at l = 1..N.
+        """
+        ...
+
+
 def acceleration_estimate(history: list[np.ndarray], h: float) -> np.ndarray:
     """Second difference (x_(k) − 2 x_(k−T_c) + x_(k−2T_c)) / h², 0 until three measurements."""
     if len(history) < 3:
@@ -138,6 +229,8 @@ class TaskSpaceEstimator:
         mode: ``cv`` (the dissertation's (4.1)–(4.2)), ``cv2`` or ``ca`` (:func:`extrapolate`).
     """
 
+    wants_rotations: bool = False
+
     def __init__(self, dt: float, Tc: int, mode: str = "cv") -> None:
         self.dt, self.Tc, self.mode = dt, Tc, mode
         self._history: list[np.ndarray] = []
@@ -145,9 +238,10 @@ class TaskSpaceEstimator:
     def reset(self) -> None:
         self._history = []
 
-    def predict(self, centers: np.ndarray, matrices: np.ndarray, N: int) -> AgentPrediction:
-        """Take the measurement of this replan and predict l = 1..N steps ahead."""
-        centers = np.asarray(centers, dtype=float)
+    def predict(self, measurement: AgentMeasurement, N: int) -> AgentPrediction:
+        """Take the measurement x_oi(k), P_i(k) of this replan and predict l = 1..N steps ahead."""
+        raw, matrices = measurement.task_space()
+        centers = np.asarray(raw, dtype=float)
         if self._history and self._history[-1].shape != centers.shape:
             self._history = []
         self._history = [*self._history[-2:], centers.copy()]
@@ -169,6 +263,8 @@ class JointSpaceEstimator:
             centres (..., N_o, m), matrices (..., N_o, m, m) and centre velocities (..., N_o, m).
     """
 
+    wants_rotations: bool = False
+
     def __init__(
         self,
         dt: float,
@@ -182,8 +278,9 @@ class JointSpaceEstimator:
     def reset(self) -> None:
         self._history = []
 
-    def predict(self, q_m: np.ndarray, N: int) -> AgentPrediction:
-        q_m = np.asarray(q_m, dtype=float)
+    def predict(self, measurement: AgentMeasurement, N: int) -> AgentPrediction:
+        """Take the measurement q_m(k) of this replan and predict l = 1..N steps ahead."""
+        q_m = np.asarray(measurement.joints(), dtype=float)
         self._history = [*self._history[-2:], q_m.copy()]
         qs, qds = extrapolate(self._history, self.dt, self.Tc, N, self.mode)  # (4.4)–(4.5)
         centers, matrices, vel = self.ellipsoids(qs, qds)

@@ -22,7 +22,7 @@ from typing import Protocol, cast
 import numpy as np
 from scipy.stats import chi2
 
-from planner.agents.estimators import AgentPrediction, PredictionSet
+from planner.agents.estimators import AgentMeasurement, AgentPrediction, PredictionSet
 from planner.agents.prediction_set import MotionBounds, extrapolated_matrices, minkowski_ball
 from planner.agents.world import as_master
 from planner.scenario.loader import Scenario
@@ -157,9 +157,12 @@ def _constant_velocity(x: np.ndarray, v: np.ndarray, dt: float, N: int) -> np.nd
 class TaskSpaceKalmanEstimator:
     """Agent centres in task space through :class:`KinematicKalmanFilter` (6.1).
 
-    Same ``predict`` interface as :class:`~planner.agents.estimators.TaskSpaceEstimator`: the
-    filtered position and velocity replace the raw ones in (4.2); P_i unchanged (4.3).
+    An :class:`~planner.agents.estimators.Estimator` like
+    :class:`~planner.agents.estimators.TaskSpaceEstimator`: the filtered position and velocity
+    replace the raw ones in (4.2); P_i unchanged (4.3).
     """
+
+    wants_rotations: bool = False
 
     def __init__(self, dt: float, kf: KinematicKalmanFilter) -> None:
         self.dt, self.kf = dt, kf
@@ -167,7 +170,9 @@ class TaskSpaceKalmanEstimator:
     def reset(self) -> None:
         self.kf.reset()
 
-    def predict(self, centers: np.ndarray, matrices: np.ndarray, N: int) -> AgentPrediction:
+    def predict(self, measurement: AgentMeasurement, N: int) -> AgentPrediction:
+        """Filter this replan's centres x_oi(k) and predict l = 1..N steps ahead."""
+        centers, matrices = measurement.task_space()
         x, v = self.kf.update(centers)
         return AgentPrediction(
             centers=_constant_velocity(x, v, self.dt, N),
@@ -179,9 +184,12 @@ class TaskSpaceKalmanEstimator:
 class JointSpaceKalmanEstimator:
     """A master robot's joints through :class:`KinematicKalmanFilter` (6.1) in joint space.
 
-    Same ``predict`` interface as :class:`~planner.agents.estimators.JointSpaceEstimator`: the
-    filtered q̂_m, q̂̇_m replace the raw ones in (4.5), ellipsoids through the forward map.
+    An :class:`~planner.agents.estimators.Estimator` like
+    :class:`~planner.agents.estimators.JointSpaceEstimator`: the filtered q̂_m, q̂̇_m replace the
+    raw ones in (4.5), ellipsoids through the forward map.
     """
+
+    wants_rotations: bool = False
 
     def __init__(
         self,
@@ -194,8 +202,9 @@ class JointSpaceKalmanEstimator:
     def reset(self) -> None:
         self.kf.reset()
 
-    def predict(self, q_m: np.ndarray, N: int) -> AgentPrediction:
-        q, qd = self.kf.update(q_m)
+    def predict(self, measurement: AgentMeasurement, N: int) -> AgentPrediction:
+        """Filter this replan's joints q_m(k) and predict l = 1..N steps ahead."""
+        q, qd = self.kf.update(measurement.joints())
         qs = _constant_velocity(q, qd, self.dt, N)
         centers, matrices, vel = self.ellipsoids(qs, np.broadcast_to(qd, qs.shape))
         return AgentPrediction(centers=centers, matrices=matrices, velocities=vel)
@@ -214,7 +223,7 @@ class KalmanSetEstimator:
     axes turn and grown by that radius.
     """
 
-    wants_rotations = True
+    wants_rotations: bool = True
 
     def __init__(
         self, dt: float, Tc: int, sigma: float, bounds: MotionBounds, alpha: float
@@ -228,13 +237,11 @@ class KalmanSetEstimator:
         self.kf.reset()
         self._rot = []
 
-    def predict(
-        self,
-        centers: np.ndarray,
-        matrices: np.ndarray,
-        N: int,
-        rotations: np.ndarray | None = None,
-    ) -> AgentPrediction:
+    def predict(self, measurement: AgentMeasurement, N: int) -> AgentPrediction:
+        """Filter this replan's centres, turn the ellipsoids with their measured axes and
+        predict the set l = 1..N steps ahead."""
+        centers, matrices = measurement.task_space()
+        rotations = measurement.rotations
         dt, h = self.dt, self.Tc * self.dt
         x, v = self.kf.update(centers)
         m = x.shape[-1]

@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.agents.estimators import JointSpaceEstimator, TaskSpaceEstimator
+from planner.agents.estimators import Estimator, JointSpaceEstimator, TaskSpaceEstimator
 from planner.agents.kalman import (
     JointSpaceKalmanEstimator,
     KalmanSetEstimator,
@@ -154,7 +154,7 @@ class _MasterMap:
         return np.asarray(var, dtype=float)[:, None, None, None] * jjt
 
 
-def make_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) -> Any:
+def make_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) -> Estimator:
     """The estimation block of a noise-handling mode (module docstring)."""
     if mode not in MODES:
         raise ValueError(f"noise mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -163,7 +163,9 @@ def make_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) ->
     eye = np.eye(agents.dim)
     if mode in ("kf", "kf_chance"):
         kf = kalman_for(scenario, sigma)
-        est: Any = JointSpaceKalmanEstimator(dt, kf, fk) if fk else TaskSpaceKalmanEstimator(dt, kf)
+        est: Estimator = (
+            JointSpaceKalmanEstimator(dt, kf, fk) if fk else TaskSpaceKalmanEstimator(dt, kf)
+        )
         if mode == "kf":
             return est
 
@@ -174,7 +176,7 @@ def make_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) ->
             return pos[:, None, None, None] * eye, vel[:, None, None, None] * eye
 
         return ChanceEstimator(est, kf_cov, dt, alpha, inflation="rigid")
-    base: Any = JointSpaceEstimator(dt, Tc, fk) if fk else TaskSpaceEstimator(dt, Tc)
+    base: Estimator = JointSpaceEstimator(dt, Tc, fk) if fk else TaskSpaceEstimator(dt, Tc)
     if mode == "none":
         return base
     s2 = velocity_noise_std(sigma, dt, Tc) ** 2
@@ -198,7 +200,7 @@ def takes_set(mode: str | None, agents_kind: str) -> bool:
     return mode is None or (mode in SET_MODES and agents_kind != "robot")
 
 
-def set_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) -> Any:
+def set_estimator(scenario: Scenario, mode: str, sigma: float, alpha: float) -> Estimator:
     """The estimation block of a noise mode with ``prediction="set"``."""
     if mode not in SET_MODES:
         raise ValueError(
@@ -313,14 +315,14 @@ class NoisySimulation(Simulation):
             return super().default_prediction()
         return "point"
 
-    def _mode_estimator(self) -> Any:
+    def _mode_estimator(self) -> Estimator:
         if self.mode is None:
             return self.exact_estimator()
         if self.options.prediction == "set":
             return set_estimator(self.scenario, self.mode, self.sigma, self.alpha)
         return make_estimator(self.scenario, self.mode, self.sigma, self.alpha)
 
-    def _make_estimator(self) -> Any:
+    def _make_estimator(self) -> Estimator:
         return self._mode_estimator()
 
     def set_options(self, options: RunOptions) -> None:

@@ -5,7 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.agents.estimators import AgentPrediction, PredictionSet, velocity_estimate
+from planner.agents.estimators import (
+    AgentMeasurement,
+    AgentPrediction,
+    PredictionSet,
+    velocity_estimate,
+)
 from planner.agents.prediction_set import MotionBounds, joint_space_set, lever_arms, task_space_set
 
 # --------------------------------------------------------------------------------------------
@@ -28,7 +33,7 @@ class TaskSpaceSetEstimator:
         bounds: declared bounds per ellipsoid.
     """
 
-    wants_rotations = True
+    wants_rotations: bool = True
 
     def __init__(self, dt: float, Tc: int, bounds: MotionBounds) -> None:
         self.dt, self.Tc, self.bounds = dt, Tc, bounds
@@ -37,17 +42,13 @@ class TaskSpaceSetEstimator:
     def reset(self) -> None:
         self._history = []
 
-    def predict(
-        self,
-        centers: np.ndarray,
-        matrices: np.ndarray,
-        N: int,
-        rotations: np.ndarray | None = None,
-    ) -> AgentPrediction:
+    def predict(self, measurement: AgentMeasurement, N: int) -> AgentPrediction:
         """Take this replan's measurement (centres, matrices and, if known, axes)."""
-        centers = np.asarray(centers, dtype=float)
+        raw, matrices = measurement.task_space()
+        centers = np.asarray(raw, dtype=float)
         if self._history and self._history[-1][0].shape != centers.shape:
             self._history = []
+        rotations = measurement.rotations
         rot = None if rotations is None else np.asarray(rotations, dtype=float)
         self._history = [*self._history[-1:], (centers.copy(), np.asarray(matrices, float), rot)]
         nominal, pset = task_space_set(self._history, self.bounds, self.dt, self.Tc, N)
@@ -62,6 +63,8 @@ class JointSpaceSetEstimator:
         base_rot: R_b, the rotation of the master's base in world, (m, m) (its Jacobians are
             in the base frame); None: the identity.
     """
+
+    wants_rotations: bool = False
 
     def __init__(
         self,
@@ -81,7 +84,9 @@ class JointSpaceSetEstimator:
     def reset(self) -> None:
         self._history = []
 
-    def predict(self, q_m: np.ndarray, N: int) -> AgentPrediction:
+    def predict(self, measurement: AgentMeasurement, N: int) -> AgentPrediction:
+        """Take this replan's measurement q_m(k) and predict the set l = 1..N steps ahead."""
+        q_m = measurement.joints()
         self._history = [*self._history[-1:], np.asarray(q_m, dtype=float).copy()]
         hist, h = self._history, self.Tc * self.dt
         qd_hat = velocity_estimate(hist, h, 1) if len(hist) >= 2 else np.zeros_like(hist[-1])

@@ -1,12 +1,15 @@
 """What a decision maker is given and what one replan returns: the goal, the parameters of the
-decision-making block (Tables 5.1 and 5.3) and the result of a replan."""
+decision-making block (Tables 5.1 and 5.3), the result of a replan and the interface every
+decision maker (QP / QPS, NLP) offers."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
+from planner.agents.estimators import AgentPrediction
 from planner.optimization.problem import QPWeights
 from planner.safety.index import SafetyParams
 
@@ -128,3 +131,49 @@ class ReplanResult:
     max_si: float
     deadline_hit: bool = False
     binding: tuple[str, int, int, float] | None = None
+
+
+class Planner(Protocol):
+    """The decision-making block (section 4.5) as the simulation and the app use it:
+    :class:`~planner.optimization.decision.DecisionMaker` (QP / QPS) and
+    :class:`~planner.optimization.nlp.NLPDecisionMaker` (NLP).
+
+    Attributes:
+        config: the block's parameters (a replan reads them; the app may replace them).
+        goal: the goal of J_p (4.11); the simulation sets its ``q`` (the joint-space attraction's
+            configuration).
+        rebuilds: how often the QP was rebuilt because a QPS selection outgrew it (0 for NLP).
+    """
+
+    config: PlannerConfig
+    goal: Goal
+    rebuilds: int
+
+    def replan(self, z0: np.ndarray, u_prev: np.ndarray, pred: AgentPrediction) -> ReplanResult:
+        """One replan.
+
+        Args:
+            z0: the current state z_(0) = (q, q̇), (2n,).
+            u_prev: the input applied last, u_(−1), (n,).
+            pred: the agents predicted over the horizon (section 4.2).
+
+        Returns:
+            The verified plan z_(1..N), u_(0..N−1), or a fallback's.
+        """
+        ...
+
+    def reset(self) -> None:
+        """Forget the previous plan: the next replan is the one a new planner would make."""
+        ...
+
+    def attract_joint_goal(self, on: bool = True) -> bool:
+        """Switch the joint-space attraction k_q‖q_(N) − q_goal‖² on (or off).
+
+        Args:
+            on: add the term (True) or remove it (False).
+
+        Returns:
+            Whether the objective now is as asked; False when the goal has no configuration or
+            the planner has no such term (NLP).
+        """
+        ...

@@ -17,7 +17,7 @@ from planner.agents.estimators import AgentPrediction
 from planner.model.robot import Robot
 from planner.optimization.blocks import discrete_model
 from planner.optimization.config import Goal, PlannerConfig, ReplanResult
-from planner.optimization.decision import DecisionMaker
+from planner.optimization.fallback import Fallback
 from planner.optimization.linearization import momentum_margin, rows_from_terms
 from planner.optimization.verification import rollout
 from planner.safety.index import evaluate
@@ -37,8 +37,17 @@ def lifted_dynamics(n: int, N: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return Phi.reshape(N * 2 * n, 2 * n), Gam.reshape(N * 2 * n, N * n)
 
 
-class NLPDecisionMaker(DecisionMaker):
-    """(4.10) by SLSQP; shares the fallback and logging of :class:`DecisionMaker`."""
+class NLPDecisionMaker(Fallback):
+    """(4.10) by SLSQP, a :class:`~planner.optimization.config.Planner`; shares the verification
+    and the fallbacks (keep the previous plan or brake) of
+    :class:`~planner.optimization.decision.DecisionMaker`, not its QP.
+
+    Args:
+        robot: the robot planned for.
+        config: the block's parameters (``formulation="nlp"``).
+        goal: the goal of J_p (4.11).
+        n_agents: agent ellipsoids N_o.
+    """
 
     def __init__(self, robot: Robot, config: PlannerConfig, goal: Goal, n_agents: int) -> None:
         self.robot, self.config, self.goal, self.n_agents = robot, config, goal, n_agents
@@ -50,7 +59,19 @@ class NLPDecisionMaker(DecisionMaker):
         self.rebuilds = 0
 
     def reset(self) -> None:
+        """Forget the previous plan (the warm start of the next solve)."""
         self.prev = None
+
+    def attract_joint_goal(self, on: bool = True) -> bool:
+        """The NLP keeps the dissertation's objective (4.10): it has no joint-space attraction.
+
+        Args:
+            on: ignored.
+
+        Returns:
+            False, always (a stall of an NLP run is marked ``stuck``).
+        """
+        return False
 
     @property
     def n_variables(self) -> int:

@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 from scipy.stats import chi2, norm
 
-from planner.agents.estimators import AgentPrediction
+from planner.agents.estimators import AgentMeasurement, AgentPrediction, Estimator
 
 
 def chi2_quantile(p: float, m: int) -> float:
@@ -141,7 +140,8 @@ class ChanceEstimator:
     """Wraps an estimator; its predictions carry the chance-constraint data of (6.32), (6.44).
 
     Args:
-        base: the estimator whose ``predict`` gives the mean prediction (6.18a).
+        base: the estimator whose ``predict`` gives the mean prediction (6.18a); the wrapper
+            measures the axes if it does (``wants_rotations``).
         covariances: see :data:`Covariances`, evaluated right after ``base.predict``.
         dt: Δt.
         alpha: α of (6.5).
@@ -150,7 +150,7 @@ class ChanceEstimator:
 
     def __init__(
         self,
-        base: Any,
+        base: Estimator,
         covariances: Covariances,
         dt: float,
         alpha: float,
@@ -158,11 +158,13 @@ class ChanceEstimator:
     ) -> None:
         self.base, self.covariances, self.dt, self.alpha = base, covariances, dt, alpha
         self.inflation = inflation
+        self.wants_rotations: bool = base.wants_rotations
 
     def reset(self) -> None:
         self.base.reset()
 
-    def predict(self, *args: Any) -> AgentPrediction:
-        pred = self.base.predict(*args)
+    def predict(self, measurement: AgentMeasurement, N: int) -> AgentPrediction:
+        """The base estimator's prediction of N steps with the chance-constraint data."""
+        pred = self.base.predict(measurement, N)
         pos, vel = self.covariances(len(pred.centers))
         return chance_prediction(pred, vel, self.dt, self.alpha, pos, inflation=self.inflation)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.agents.estimators import JointSpaceEstimator, TaskSpaceEstimator
+from planner.agents.estimators import AgentMeasurement, JointSpaceEstimator, TaskSpaceEstimator
 
 
 def test_task_space_constant_velocity_is_exact_for_linear_motion() -> None:
@@ -14,10 +14,10 @@ def test_task_space_constant_velocity_is_exact_for_linear_motion() -> None:
     x0 = np.array([[0.5, 0.1], [0.2, -0.3]])
     P = np.broadcast_to(np.eye(2) * 4.0, (2, 2, 2))
     est = TaskSpaceEstimator(dt, Tc)
-    first = est.predict(x0, P, N)
+    first = est.predict(AgentMeasurement(x0, P), N)
     np.testing.assert_allclose(first.velocities, 0.0)  # one measurement: no velocity yet
     x1 = x0 + Tc * dt * v
-    pred = est.predict(x1, P, N)
+    pred = est.predict(AgentMeasurement(x1, P), N)
     np.testing.assert_allclose(pred.velocities[0], v)  # (4.1)
     for l in range(1, N + 1):  # (4.2)
         np.testing.assert_allclose(pred.centers[l - 1], x1 + l * dt * v)
@@ -37,8 +37,8 @@ def test_joint_space_prediction_goes_through_the_map() -> None:
         )
 
     est = JointSpaceEstimator(dt, Tc, ellipsoids)
-    est.predict(np.array([0.0, 1.0]), N)
-    pred = est.predict(np.array([0.01, 0.98]), N)
+    est.predict(AgentMeasurement(q=np.array([0.0, 1.0])), N)
+    pred = est.predict(AgentMeasurement(q=np.array([0.01, 0.98])), N)
     qd = np.array([1.0, -2.0])  # (4.4)
     np.testing.assert_allclose(seen[-1][1][0], qd)
     for l in range(1, N + 1):  # (4.5)
@@ -62,7 +62,7 @@ def test_ca_is_exact_and_cv2_lag_free_for_a_uniformly_accelerating_agent() -> No
 
     est = {mode: TaskSpaceEstimator(dt, Tc, mode) for mode in ("ca", "cv2", "cv")}
     for k in range(4):
-        pred = {mode: e.predict(x(k * h), P, N) for mode, e in est.items()}
+        pred = {mode: e.predict(AgentMeasurement(x(k * h), P), N) for mode, e in est.items()}
     now = 3 * h
     ahead = now + dt * np.arange(1, N + 1)
     np.testing.assert_allclose(pred["ca"].centers, x(ahead), atol=1e-12)

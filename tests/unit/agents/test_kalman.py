@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from planner.agents.estimators import AgentMeasurement
 from planner.agents.kalman import (
     JointSpaceKalmanEstimator,
     KinematicKalmanFilter,
@@ -57,7 +58,7 @@ def test_task_space_kalman_estimator_predicts_linear_motion() -> None:
     est = TaskSpaceKalmanEstimator(dt, KinematicKalmanFilter(Tc * dt, sigma, 0.0, 1.0))
     sensor = GaussianSensor(sigma, 5)
     for n in range(200):
-        pred = est.predict(sensor(n, x0 + n * Tc * dt * v), P, N)
+        pred = est.predict(AgentMeasurement(sensor(n, x0 + n * Tc * dt * v), P), N)
     x_now = x0 + 199 * Tc * dt * v
     np.testing.assert_allclose(pred.velocities[0], v, atol=0.01)
     np.testing.assert_allclose(pred.centers[-1], x_now + N * dt * v, atol=3e-3)
@@ -77,6 +78,6 @@ def test_joint_space_kalman_estimator_goes_through_the_map() -> None:
     est = JointSpaceKalmanEstimator(0.01, KinematicKalmanFilter(0.01, 1e-4, 0.0, 1.0), ellipsoids)
     qd = np.array([1.0, -2.0])
     for n in range(100):
-        pred = est.predict(np.array([0.0, 1.0]) + n * 0.01 * qd, 5)
+        pred = est.predict(AgentMeasurement(q=np.array([0.0, 1.0]) + n * 0.01 * qd), 5)
     np.testing.assert_allclose(pred.velocities[0, 0], qd, atol=1e-3)
     assert pred.centers.shape == (5, 1, 2)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.agents.estimators import TaskSpaceEstimator
+from planner.agents.estimators import AgentMeasurement, TaskSpaceEstimator
 from planner.agents.kalman import (
     TaskSpaceKalmanEstimator,
 )
@@ -73,8 +73,9 @@ def test_constant_velocity_estimate_has_the_derived_velocity_noise() -> None:
     sensor = GaussianSensor(sigma, 0)
     est = TaskSpaceEstimator(dt, Tc)
     truth = np.zeros((reps, 2))
-    est.predict(sensor(0, truth), np.broadcast_to(np.eye(2), (reps, 2, 2)), 1)
-    v = est.predict(sensor(Tc, truth), np.broadcast_to(np.eye(2), (reps, 2, 2)), 1).velocities
+    P = np.broadcast_to(np.eye(2), (reps, 2, 2))
+    est.predict(AgentMeasurement(sensor(0, truth), P), 1)
+    v = est.predict(AgentMeasurement(sensor(Tc, truth), P), 1).velocities
     assert v.std() == pytest.approx(velocity_noise_std(sigma, dt, Tc), rel=0.02)
     assert velocity_noise_std(sigma, dt, Tc) == pytest.approx(np.sqrt(2) * sigma / (Tc * dt))
 

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planner.agents.bounds_check import BoundsMonitor
-from planner.agents.estimators import AgentPrediction
+from planner.agents.estimators import AgentMeasurement, AgentPrediction
 from planner.agents.prediction_set import (
     MotionBounds,
     joint_space_set,
@@ -241,7 +241,7 @@ def test_the_master_estimator_bounds_its_next_step_in_the_world_frame(seed: int)
     est = JointSpaceSetEstimator(dt, Tc, bounds, agents.robot, through_fk, agents.base_rot)
     h = Tc * dt
     for t in (-h, 0.0):
-        pred = est.predict(q0 + v0 * t + 0.5 * a * t * t, N)
+        pred = est.predict(AgentMeasurement(q=q0 + v0 * t + 0.5 * a * t * t), N)
     assert pred.set is not None
     for l in range(1, Tc + 1):
         t = l * dt
