@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from planner.agents.estimators import AgentMeasurement, JointSpaceEstimator, TaskSpaceEstimator
 
@@ -72,3 +73,17 @@ def test_ca_is_exact_and_cv2_lag_free_for_a_uniformly_accelerating_agent() -> No
     np.testing.assert_allclose(
         pred["cv2"].centers, x(now) + (v0 + a * now) * (ahead - now)[:, None, None], atol=1e-12
     )
+
+
+def test_a_measurement_holds_centers_and_matrices_or_joints() -> None:
+    x, P, q = np.zeros((1, 2)), np.eye(2)[None], np.zeros(2)
+    people, master = AgentMeasurement(x, P), AgentMeasurement(q=q)
+    centers, matrices = people.task_space()
+    assert centers is x and matrices is P and master.joints() is q
+    for bad in ({}, {"centers": x}, {"centers": x, "matrices": P, "q": q}):
+        with pytest.raises(ValueError):
+            AgentMeasurement(**bad)
+    with pytest.raises(ValueError):
+        master.task_space()
+    with pytest.raises(ValueError):
+        people.joints()

@@ -352,6 +352,19 @@ def test_the_nlp_falls_back_without_a_soft_twin() -> None:
     assert kind == "brake"
 
 
+def test_the_nlp_is_a_planner_without_the_joint_goal_attraction() -> None:
+    """NLPDecisionMaker shares the fallbacks, not the QP planner: it keeps the objective (4.10),
+    so attracting to the goal configuration is refused and its configuration stays."""
+    from planner.optimization.nlp import NLPDecisionMaker
+
+    sim = _sim("two_link_hrc", "nlp")
+    dm = sim.decision
+    assert isinstance(dm, NLPDecisionMaker) and not isinstance(dm, DecisionMaker)
+    weights = dm.config.weights
+    assert dm.attract_joint_goal(True) is False
+    assert dm.config.weights == weights and dm.rebuilds == 0
+
+
 def test_qps_adds_rows_it_left_out_without_relinearising(monkeypatch: pytest.MonkeyPatch) -> None:
     """A QPS plan that violates only rows outside its QP gets them added and is solved again
     around the same linearisation: one linearisation for both passes, no back-off added."""
