@@ -1,14 +1,14 @@
 """Ground-truth safety of the shipped scenarios against their horizon N (issue 19).
 
-    python scripts/horizon_safety.py [--scenarios S ...] [--horizons 24 48]
+    python scripts/horizon_safety.py [--scenarios S ...] [--horizons [N ...]]
         [--formulations qp qps] [--predictions set] [--steps K]
 
-Each scenario runs with its own horizon and with every ``--horizons`` N (k_p = k_p_factor·N/k_po,
-as the loader does: ``app.bench.scaling.with_horizon``), per formulation and prediction, to the
-goal or the scenario's ``max_steps`` (``--steps K``: at most K steps), and prints one markdown row
-per run from the run's summary (ground truth, :func:`planner.run_log.summarize`): the step the
-goal was reached at, max SI, steps over S_a that the planner did not see coming (silent) and
-those an agent caused, fallbacks and max |jerk|.
+Each scenario runs with its own horizon and with every ``--horizons`` N (default 24 48; none:
+its own only; k_p = k_p_factor·N/k_po, as the loader does: ``app.bench.scaling.with_horizon``),
+per formulation and prediction, to the goal or the scenario's ``max_steps`` (``--steps K``: at
+most K steps), and prints one markdown row per run from the run's summary (ground truth,
+:func:`planner.run_log.summarize`): the step the goal was reached at, max SI, steps over S_a
+that the planner did not see coming (silent) and those an agent caused, fallbacks and max |jerk|.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ SHIPPED = ("two_link_hrc", "two_link_rrc", "itri_hrc", "itri_rrc")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--scenarios", nargs="+", default=list(SHIPPED), choices=list_scenarios())
-    parser.add_argument("--horizons", nargs="+", type=int, default=[24, 48])
+    parser.add_argument("--horizons", nargs="*", type=int, default=[24, 48])
     parser.add_argument("--formulations", nargs="+", default=["qp", "qps"], choices=("qp", "qps"))
     parser.add_argument("--predictions", nargs="+", default=["set"], choices=sorted(PREDICTIONS))
     parser.add_argument("--steps", type=int, default=None, help="at most this many steps")
