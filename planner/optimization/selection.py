@@ -33,16 +33,8 @@ class QPSSelection(LinearizedQP):
         counts = [len(rows) for rows in self._selected]
         ks = np.repeat(np.arange(N), counts)
         rs = np.concatenate(self._selected).astype(int) if ks.size else np.zeros(0, int)
-        momentum = rs >= P
-        if self._hard_steps() < N and ks.size:  # a soft tail (docs/scaling.md): guidance only;
-            # each of its steps keeps at most the block's rows of each kind, those nearest to
-            # binding at z_lin, so that the tail never grows (rebuilds) the block
-            group = 2 * ks + momentum
-            by = np.lexsort((bound[ks, rs] - self._margin[ks, rs] - c[ks, rs], group))
-            rank = np.arange(len(by)) - np.searchsorted(group[by], group[by])
-            limit = np.where(momentum[by], self._capacity[1], self._capacity[0])
-            kept = by[(ks[by] < self._hard_steps()) | (rank < limit)]
-            ks, rs = ks[kept], rs[kept]
+        if self._hard_steps() < N:
+            ks, rs = self._capped_tail(ks, rs, bound - self._margin - c)
         order = np.lexsort((rs, ks))  # by step, then row: distance rows before momentum rows
         ks, rs = ks[order], rs[order]
         momentum = rs >= P
@@ -74,6 +66,20 @@ class QPSSelection(LinearizedQP):
         G[ks, slots], h[ks, slots], b[ks, slots] = g_sel, rhs_sel, relax_sel
         self.qp.set_safety_rows(G, h, b)
         return len(ks)
+
+    def _capped_tail(
+        self, ks: np.ndarray, rs: np.ndarray, slack: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The selected rows (step ks, row rs) with each step of the soft tail (k ≥ hard_steps:
+        guidance only, docs/scaling.md) cut to the block's capacity of each kind, keeping the
+        rows of least ``slack`` (N, R) at z_lin, so that the tail never grows the block."""
+        momentum = rs >= self.n_pairs
+        group = 2 * ks + momentum
+        by = np.lexsort((slack[ks, rs], group))
+        rank = np.arange(len(by)) - np.searchsorted(group[by], group[by])
+        limit = np.where(momentum[by], self._capacity[1], self._capacity[0])
+        kept = by[(ks[by] < self._hard_steps()) | (rank < limit)]
+        return ks[kept], rs[kept]
 
     def _shift_selection(self) -> None:
         """Move the almost-active rows T_c steps earlier; new tail steps inherit the last one."""
