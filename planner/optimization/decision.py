@@ -213,13 +213,11 @@ class DecisionMaker(QPSSelection, Fallback):
             result_z, result_u, max_si, g_result = best
         else:
             t0 = time.perf_counter()
-            result_z, result_u, max_si, fallback = self._fallback(
+            result_z, result_u, max_si, fallback, g_result = self._fallback(
                 z0, pred, u_prev, evade=not late, time_limit=_time_left(deadline)
             )
             solve_s += time.perf_counter() - t0
             status = f"{status}->{fallback}"
-        if fallback is not None:
-            g_result = self.true_rows(result_z, pred)
         if cfg.formulation == "qps":  # section 4.6: near-active rows of the plan handed on
             self._select_from(g_result)
         self.prev = (result_z, result_u)

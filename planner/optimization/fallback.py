@@ -59,12 +59,17 @@ class Fallback(Verification):
         *,
         evade: bool = True,
         time_limit: float | None = None,
-    ) -> tuple[np.ndarray, np.ndarray, float, str]:
+    ) -> tuple[np.ndarray, np.ndarray, float, str, np.ndarray]:
         """No verified plan: keep the previous plan if it is still safe; otherwise take the
         safer (by the predicted SI) of braking at the largest deceleration the limits allow
         and the evasive plan of the soft-constrained QP (least violation of the same rows;
         not tried when ``evade`` is False: the replan's time is up). Both keep the jerk within
-        ``jerk_limit`` from u_prev, the input applied last."""
+        ``jerk_limit`` from u_prev, the input applied last.
+
+        Returns:
+            (z, u, worst predicted SI of the verified steps, the fallback's name, the true
+            rows g (N, R) of z), as :meth:`_candidate` computed them.
+        """
         cfg, n, acc = self.config, self.robot.n, self.robot.acc_limit
         S_a, J = cfg.safety.S_a, self._jerk_bound()
         if self.prev is not None:
@@ -72,22 +77,22 @@ class Fallback(Verification):
             u = u_planned[cfg.Tc :]
             last = u[-1] if len(u) else u_prev
             tail = brake_inputs(z_prev[-1, n:], acc, cfg.dt, cfg.N - len(u), last, J)
-            z, u, worst, _ = self._candidate(z0, np.concatenate([u, tail]), pred)
+            z, u, worst, g = self._candidate(z0, np.concatenate([u, tail]), pred)
             if worst <= S_a + cfg.violation_tol:
-                return z, u, worst, "kept_previous"
-        z_b, u_b, worst_b, _ = self._candidate(
+                return z, u, worst, "kept_previous", g
+        z_b, u_b, worst_b, g_b = self._candidate(
             z0, brake_inputs(z0[n:], acc, cfg.dt, cfg.N, u_prev, J), pred
         )
         soft = self._evade(z0, pred, time_limit) if evade else None
         if soft is not None and soft[2] < worst_b:
-            return soft[0], soft[1], soft[2], "evade"
-        return z_b, u_b, worst_b, "brake"
+            return soft[0], soft[1], soft[2], "evade", soft[3]
+        return z_b, u_b, worst_b, "brake", g_b
 
     def _evade(
         self, z0: np.ndarray, pred: AgentPrediction, time_limit: float | None = None
-    ) -> tuple[np.ndarray, np.ndarray, float] | None:
+    ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
         """Solve the soft-constrained twin of the last QP (same parameter values), within
-        ``time_limit`` seconds if given."""
+        ``time_limit`` seconds if given: (z, u, worst, g) as :meth:`_candidate`."""
         if self._soft is None or (self._soft.capacity, self._soft.q_only) != (
             self.qp.capacity,
             self.qp.q_only,
@@ -100,5 +105,4 @@ class Fallback(Verification):
         self._soft.solve(time_limit=time_limit)
         if self._soft.u.value is None:
             return None
-        z, u, worst, _ = self._candidate(z0, np.asarray(self._soft.u.value), pred)
-        return z, u, worst
+        return self._candidate(z0, np.asarray(self._soft.u.value), pred)

@@ -173,7 +173,7 @@ class NLPDecisionMaker(Fallback):
         fallback = None
         max_si = float(g.max())
         if not (inside and max_si <= cfg.safety.S_a + cfg.violation_tol):
-            z, u, max_si, fallback = self._fallback(z0, pred, u_prev)
+            z, u, max_si, fallback, _ = self._fallback(z0, pred, u_prev)
             status = f"{status}->{fallback}"
         self.prev = (z, u)
         return ReplanResult(

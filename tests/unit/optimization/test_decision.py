@@ -344,11 +344,11 @@ def test_the_nlp_falls_back_without_a_soft_twin() -> None:
     sim = _sim("two_link_hrc", "nlp")
     sim.step()
     dm = sim.decision
-    z, _u, worst, kind = dm._fallback(sim.z, sim.prediction, sim.u_prev)
+    z, _u, worst, kind, _g = dm._fallback(sim.z, sim.prediction, sim.u_prev)
     assert kind in ("kept_previous", "brake")
     assert z.shape == (sim.config.N, 2 * sim.robot.n) and np.isfinite(worst)
     dm.prev = None  # nothing to keep: it brakes
-    z, _u, worst, kind = dm._fallback(sim.z, sim.prediction, sim.u_prev)
+    z, _u, worst, kind, _g = dm._fallback(sim.z, sim.prediction, sim.u_prev)
     assert kind == "brake"
 
 
