@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from planner.exceptions import SpecError
+from planner.model.ik import solve_ik
 
 IKSolver = Callable[[Any, np.ndarray, np.ndarray], np.ndarray | None]
 """(master robot, target in its base frame (m,), seed q (n,)) -> q, or None when out of reach."""
@@ -20,8 +21,6 @@ RETURN_TOL = 1e-6  # rad: a returning master is back on its script once this clo
 def default_ik(robot: Any, target: np.ndarray, q_seed: np.ndarray) -> np.ndarray | None:
     """Position IK from the current joints (planner.model.ik); None when the target is out of
     reach."""
-    from planner.model.ik import solve_ik
-
     try:
         return solve_ik(robot, target, q_seed=q_seed, restarts=0).q
     except SpecError:

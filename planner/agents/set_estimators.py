@@ -3,6 +3,8 @@ task space, a master robot in joint space."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from planner.agents.estimators import (
@@ -20,8 +22,6 @@ from planner.agents.prediction_set import MotionBounds, joint_space_set, lever_a
 
 def with_set(pred: AgentPrediction, pset: PredictionSet) -> AgentPrediction:
     """``pred`` planned against ``pset``: its grown ellipsoids and its approach margin."""
-    from dataclasses import replace
-
     return replace(pred, set=pset)
 
 

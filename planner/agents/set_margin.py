@@ -4,6 +4,7 @@ set's velocities (the momentum margin of the MSI rows) and whether the true agen
 from __future__ import annotations
 
 import numpy as np
+from scipy.optimize import lsq_linear
 
 from planner.agents.estimators import AgentPrediction
 
@@ -86,8 +87,6 @@ def _unit_directions(m: int) -> np.ndarray:
 def zonotope_distance(points: np.ndarray, generators: np.ndarray) -> np.ndarray:
     """Distance of each point from the zonotope {G w : |w|∞ ≤ 1} about the origin, (K,), for
     points (K, m) and generators (K, m, G): the bounded least squares min_w ‖G w − x‖."""
-    from scipy.optimize import lsq_linear
-
     out = np.linalg.norm(points, axis=-1)
     for i, (x, G) in enumerate(zip(points, generators, strict=True)):
         if out[i] > 0.0 and np.any(G):
