@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from planner.optimization.backend import CompiledOSQP
 from planner.optimization.blocks import discrete_model
 from planner.optimization.problem import PAD_RHS, QPProblem, QPWeights
 
@@ -372,22 +373,29 @@ def test_the_backup_with_selected_rows_solves_the_full_problem(seed: int) -> Non
         assert compiled.backup_rounds > rounds
 
 
-def test_the_backup_needs_more_rounds_when_binding_rows_were_left_out() -> None:
-    """With the zero vector as reference every safety row (slack 0.3 > BACKUP_SLACK there) is
-    left out; those that bind at the optimum come back in a second round."""
-    import planner.optimization.backend as qp_module
-
+def _speed_bounded_far_goal() -> CompiledOSQP:
+    """The compiled QP of :func:`_filled` (seed 8) with safety rows |q̇_1|, |q̇_2| ≤ 0.3 at every
+    step (slack 0.3 at z = 0) and a goal far away, so that the rows bind."""
     qp = _filled(np.random.default_rng(8))
     G = np.zeros((N, CAP, 2 * n))
-    for j in range(2):  # |q̇_1|, |q̇_2| ≤ 0.3 at every step: slack 0.3 at z = 0
+    for j in range(2):
         G[:, 2 * j, n + j] = 1.0
         G[:, 2 * j + 1, n + j] = -1.0
     h = np.full((N, CAP), PAD_RHS)
     h[:, :4] = 0.3
     qp.set_safety_rows(G, h)
-    qp.params["a_pe"].value = np.array([20.0, 0.0, 0.0])  # the goal pulls far away
+    qp.params["a_pe"].value = np.array([20.0, 0.0, 0.0])
     qp.compile()
-    compiled = qp._compiled
+    assert qp._compiled is not None
+    return qp._compiled
+
+
+def test_the_backup_needs_more_rounds_when_binding_rows_were_left_out() -> None:
+    """With the zero vector as reference every safety row (slack 0.3 > BACKUP_SLACK there) is
+    left out; those that bind at the optimum come back in a second round."""
+    import planner.optimization.backend as qp_module
+
+    compiled = _speed_bounded_far_goal()
     P, q, A, _, upper = compiled.problem_data()
     full = compiled._clarabel(P, q, A, upper, None)
     reference = np.zeros(len(full[1]))
@@ -409,17 +417,7 @@ def test_a_further_round_adds_every_almost_active_row_left_out(
     per violated row otherwise: on itri_hrc at N = 96 QPS, 95 rounds for 38 backups before)."""
     import planner.optimization.backend as qp_module
 
-    qp = _filled(np.random.default_rng(8))
-    G = np.zeros((N, CAP, 2 * n))
-    for j in range(2):  # |q̇_1|, |q̇_2| ≤ 0.3 at every step: slack 0.3 at z = 0
-        G[:, 2 * j, n + j] = 1.0
-        G[:, 2 * j + 1, n + j] = -1.0
-    h = np.full((N, CAP), PAD_RHS)
-    h[:, :4] = 0.3
-    qp.set_safety_rows(G, h)
-    qp.params["a_pe"].value = np.array([20.0, 0.0, 0.0])
-    qp.compile()
-    compiled = qp._compiled
+    compiled = _speed_bounded_far_goal()
     P, q, A, _, upper = compiled.problem_data()
     seen: list[tuple[int, np.ndarray]] = []  # (rows, solution) of each round
     real = compiled._clarabel_rows
