@@ -110,6 +110,14 @@ class PredictionSet:
             gens,
         )  # fmt: skip
 
+    def of_agents(self, agents: np.ndarray) -> PredictionSet:
+        """The set of the agent ellipsoids ``agents`` (indices along N_o), in that order."""
+        gens = None if self.velocity_generators is None else self.velocity_generators[:, agents]
+        return PredictionSet(
+            self.matrices[:, agents], self.center_radius[:, agents],
+            self.velocity_radius[:, agents], self.max_speed[agents], gens,
+        )  # fmt: skip
+
     def velocity_bound(self) -> np.ndarray:
         """A radius of a ball about the predicted velocity that holds the whole velocity set,
         (N, N_o): velocity_radius plus the generators' lengths."""
@@ -149,6 +157,21 @@ class AgentPrediction:
         if self.set is not None:
             return self.set.matrices
         return self.matrices if self.chance_matrices is None else self.chance_matrices
+
+    def of_agents(self, agents: np.ndarray) -> AgentPrediction:
+        """The prediction of the agent ellipsoids ``agents`` (indices along N_o), in that order."""
+
+        def pick(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[:, agents]
+
+        return AgentPrediction(
+            centers=self.centers[:, agents],
+            matrices=self.matrices[:, agents],
+            velocities=self.velocities[:, agents],
+            chance_matrices=pick(self.chance_matrices),
+            momentum_margin=pick(self.momentum_margin),
+            set=None if self.set is None else self.set.of_agents(agents),
+        )
 
 
 class Estimator(Protocol):

@@ -31,6 +31,7 @@ from planner.optimization.selection import QPSSelection
 
 DEADLINE_RESERVE_S = 1e-3  # of a replan's deadline: kept for verification and the fallbacks
 MIN_SOLVE_S = 2e-4  # the shortest OSQP time limit a pass gets
+NO_AGENTS = np.zeros(0, dtype=int)
 
 
 def _time_left(deadline: float | None) -> float | None:
@@ -141,14 +142,22 @@ class DecisionMaker(QPSSelection, Fallback):
             if deadline is not None and passes > 1 and t0 >= deadline - DEADLINE_RESERVE_S:
                 late, passes = True, passes - 1
                 break
-            if rows is None:  # (re-)linearise every candidate row around z_lin
-                rows = self._safety_rows(z_lin, pred)
+            qps = cfg.formulation == "qps"
+            if rows is None:  # (re-)linearise every candidate row around z_lin; QPS: the
+                # gradients only of the selected agents' rows, added as the selection grows
+                rows = self._safety_rows(z_lin, pred, NO_AGENTS if qps else None)
+                with_gradients = np.zeros(self.n_agents, dtype=bool)
             c, grad, bound, g_lin = rows
-            if cfg.formulation == "qps" and passes == 1:
+            if qps and passes == 1:
                 # rows almost active at the linearisation point under the *new* prediction join
                 # the rows handed on from the last plan (section 4.6): the agents moved since
                 # that plan was made, and a row that became active would cost a second pass
                 self._select_from(g_lin, union=self.prev is not None)
+            if qps:
+                need = self._selected_agents()
+                missing = need[~with_gradients[need]]
+                self._add_gradients(rows, z_lin, pred, missing)
+                with_gradients[missing] = True
             qp_before = self.qp
             n_rows = self._fill_safety(c, grad, bound, z_lin)  # may grow (rebuild) the QPS block
             rebuilt = self.qp is not qp_before

@@ -229,17 +229,57 @@ class LinearizedQP:
             p["B_ps"].save_value(np.asarray(blocks(ee.jac_s), dtype=float))
 
     def _safety_rows(
-        self, z_lin: np.ndarray, pred: AgentPrediction
+        self, z_lin: np.ndarray, pred: AgentPrediction, agents: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Values c (N, R), gradients m (N, R, 2n) and bounds (N, R) of every candidate row,
         and the true rows g (N, R) at z_lin (:func:`rows_from_terms`, for the QPS selection).
 
         Row r of step k reads c_kr + m_krᵀ (z_(k) − z_k^0) ≤ bound_kr: (4.20) with (4.21)/(4.22)
         (``rows="thesis"``, bound S_a) or the scaled form (bound 0 or −k_dsi/S_a).
+
+        Args:
+            z_lin: the linearisation point z^0 (N, 2n).
+            pred: the agents' prediction.
+            agents: compute the gradients of these agent ellipsoids' rows only (indices); the
+                others stay 0 until :meth:`_add_gradients` (QPS: the QP holds only the rows it
+                selected, and the gradients cost about three times the values). None: all.
         """
+        state = self.robot.link_state(z_lin[:, : self.robot.n], z_lin[:, self.robot.n :])
+        if agents is None:
+            c, grad, bound, g = self._rows(state, pred, gradients=True)
+            assert grad is not None
+            return c, grad, bound, g
+        c, _, bound, g = self._rows(state, pred, gradients=False)
+        rows = (c, np.zeros((*c.shape, 2 * self.robot.n)), bound, g)
+        self._add_gradients(rows, z_lin, pred, agents, state)
+        return rows
+
+    def _add_gradients(
+        self,
+        rows: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        z_lin: np.ndarray,
+        pred: AgentPrediction,
+        agents: np.ndarray,
+        state: LinkState | None = None,
+    ) -> None:
+        """Write the gradients of the rows of ``agents`` (indices) at z_lin into ``rows``."""
+        agents = np.asarray(agents, dtype=int)
+        if not agents.size:
+            return
+        n, n_o = self.robot.n, self.n_agents
+        if state is None:
+            state = self.robot.link_state(z_lin[:, :n], z_lin[:, n:])
+        _, grad, _, _ = self._rows(state, pred.of_agents(agents), gradients=True)
+        assert grad is not None
+        pairs = (np.arange(self.robot.n_ell)[:, None] * n_o + agents[None, :]).ravel()
+        rows[1][:, np.concatenate([pairs, self.n_pairs + pairs])] = grad
+
+    def _rows(
+        self, state: LinkState, pred: AgentPrediction, *, gradients: bool
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
+        """(c, m or None, bounds, g) of :meth:`_safety_rows` for the agents of ``pred``."""
         n, N, sp = self.robot.n, self.config.N, self.config.safety
-        state = self.robot.link_state(z_lin[:, :n], z_lin[:, n:])
-        margin, grad_margin = _margin_and_gradient(self.robot, pred, N, state, gradients=True)
+        margin, grad_margin = _margin_and_gradient(self.robot, pred, N, state, gradients=gradients)
         terms = evaluate(
             self.robot,
             state,
@@ -247,17 +287,25 @@ class LinearizedQP:
             pred.planning_matrices,
             pred.velocities,
             sp,
-            gradients=True,
+            gradients=gradients,
             p_margin=margin,
         )
         g = rows_from_terms(terms, N)
         if self.config.rows == "thesis":
             c = g  # (4.21)/(4.22) linearise the true rows themselves
-            assert terms.grad_a is not None and terms.grad_b is not None  # gradients=True
-            grad = np.concatenate(
-                [terms.grad_a.reshape(N, -1, 2 * n), terms.grad_b.reshape(N, -1, 2 * n)], axis=1
-            )
+            grad = None
+            if gradients:
+                assert terms.grad_a is not None and terms.grad_b is not None
+                grad = np.concatenate(
+                    [terms.grad_a.reshape(N, -1, 2 * n), terms.grad_b.reshape(N, -1, 2 * n)],
+                    axis=1,
+                )
             return c, grad, np.full_like(c, sp.S_a), g
+        if not gradients:
+            c_msi, _ = _momentum_bound(terms.d2, sp)
+            c_a, c_b = -terms.d2, terms.p - c_msi + margin
+            c = np.concatenate([c_a.reshape(N, -1), c_b.reshape(N, -1)], axis=1)
+            return c, None, self._scaled_bounds(N, c_a[0].size), g
         c_a, g_a, c_b, g_b = _scaled_rows(terms, sp, margin)
         if grad_margin is not None:  # the set's margin moves with the links
             g_b = g_b + grad_margin

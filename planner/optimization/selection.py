@@ -94,6 +94,11 @@ class QPSSelection(LinearizedQP):
         tail = np.repeat(keep[-1:], len(self._margin) - len(keep), 0)
         self._margin = 0.5 * np.concatenate([keep, tail])
 
+    def _selected_agents(self) -> np.ndarray:
+        """The agent ellipsoids with a row in the QPS selection (sorted indices)."""
+        rows = np.concatenate(self._selected).astype(int)
+        return np.unique(rows % self.n_pairs % self.n_agents)
+
     def _selection_mask(self) -> np.ndarray:
         """(N, R) True for the rows now selected into the QPS block."""
         mask = np.zeros((self.config.N, self.n_rows), dtype=bool)

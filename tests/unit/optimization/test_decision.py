@@ -512,3 +512,52 @@ def test_a_soft_tail_gets_no_back_off_from_the_verification(
     assert margins  # the verification failed and backed off
     assert dm._margin[hard - 1, 0] > 0.0
     assert dm._margin[hard, 0] == 0.0 and dm._margin[-1, 1] == 0.0
+
+
+@pytest.mark.parametrize("name", ["itri_hrc", "itri_rrc"])
+def test_rows_with_the_gradients_of_some_agents_only(name: str) -> None:
+    """``_safety_rows(..., agents)`` (QPS): every value, bound and true row as with all
+    gradients, bit for bit; the gradients of the given agents' rows as the full ones (to
+    rounding: a smaller batch), every other gradient 0; adding the rest gives the full rows."""
+    sim = Simulation(load_scenario(name), RunOptions(prediction="set", formulation="qps"))
+    for _ in range(60):
+        sim.step()
+    dm: DecisionMaker = sim.decision
+    pred, z = sim.prediction, dm.linearization_point(sim.z)
+    full = dm._safety_rows(z, pred)
+    agents = np.array([0, dm.n_agents - 1])
+    part = dm._safety_rows(z, pred, agents)
+    for a, b in ((full[0], part[0]), (full[2], part[2]), (full[3], part[3])):
+        np.testing.assert_array_equal(a, b)
+    P, n_o = dm.n_pairs, dm.n_agents
+    pairs = (np.arange(dm.robot.n_ell)[:, None] * n_o + agents[None, :]).ravel()
+    cols = np.concatenate([pairs, P + pairs])
+    scale = np.abs(full[1]).max()
+    np.testing.assert_allclose(part[1][:, cols], full[1][:, cols], rtol=0, atol=1e-12 * scale)
+    others = np.setdiff1d(np.arange(2 * P), cols)
+    assert not part[1][:, others].any() and full[1][:, others].any()
+    dm._add_gradients(part, z, pred, np.setdiff1d(np.arange(n_o), agents))
+    np.testing.assert_allclose(part[1], full[1], rtol=0, atol=1e-12 * scale)
+
+
+def test_qps_gives_every_row_it_selects_its_gradient(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Whatever the QPS selection holds when the QP is filled (pass 1, rows added by the
+    verification), the gradients of those rows have been computed: the rows written equal the
+    full linearisation's."""
+    sim = Simulation(load_scenario("itri_hrc"), RunOptions(prediction="set", formulation="qps"))
+    dm: DecisionMaker = sim.decision
+    real_fill = dm._fill_safety
+    checked = []
+
+    def fill(c, grad, bound, z_lin):  # type: ignore[no-untyped-def]
+        full = dm._safety_rows(z_lin, sim.prediction)[1]
+        for k, rows in enumerate(dm._selected):
+            rows = rows.astype(int)
+            np.testing.assert_allclose(grad[k, rows], full[k, rows], rtol=0, atol=1e-9)
+            checked.append(len(rows))
+        return real_fill(c, grad, bound, z_lin)
+
+    monkeypatch.setattr(dm, "_fill_safety", fill)
+    for _ in range(120):
+        sim.step()
+    assert sum(checked) > 0
