@@ -155,22 +155,31 @@ def serve(
     loop: bool = True,
     prediction: str | None = None,
 ) -> None:
-    """Run the demo until interrupted (``ellipsafe serve``); SIGTERM stops it cleanly too."""
+    """Run the demo until interrupted (``ellipsafe serve``); SIGTERM stops it cleanly too.
 
-    def on_term(signum: int, _frame: Any) -> None:  # docker stop (PID 1) and kill: stop cleanly
-        raise KeyboardInterrupt
+    SIGTERM and Ctrl+C only set a flag that the main loop waits on: raised as an exception
+    inside the start-up they could land in a library that swallows it (trimesh, loading the
+    robot's meshes, catches BaseException) and end the process with a traceback instead.
+    """
+    stop = threading.Event()
 
-    previous = signal.signal(signal.SIGTERM, on_term)  # before anything can be reached
+    def on_signal(signum: int, _frame: Any) -> None:  # docker stop (PID 1), kill, Ctrl+C
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     app: DemoApp | None = None
     try:
         app = DemoApp(scenario, host=host, port=port, paced=True, loop=loop, prediction=prediction)
+        if stop.is_set():  # stopped while starting
+            return
         print(f"ellipsafe demo ({scenario}) at {app.url}  (Ctrl+C to stop)", flush=True)
         app.play()
-        while True:
-            time.sleep(1.0)
+        while not stop.wait(1.0):
+            pass
     except KeyboardInterrupt:
         pass
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         if app is not None:
             app.stop()

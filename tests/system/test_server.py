@@ -668,3 +668,48 @@ def test_the_panel_describes_each_scenario(fresh: DemoApp) -> None:
     assert "itri_rrc" in app.panel.description.content
     assert "ellipsafe" in app.panel.heading.content
     assert "Goal" in app.panel.legend.content
+
+
+@pytest.mark.parametrize("name", ["SIGTERM", "SIGINT"])
+def test_a_stop_signal_during_start_up_stops_serve_cleanly(
+    monkeypatch: pytest.MonkeyPatch, name: str
+) -> None:
+    """A stop signal that arrives while the demo is still being built (loading the robot's
+    meshes, in libraries that catch BaseException: trimesh does) stops ``serve`` once the build
+    is done, without playing: it is not lost. (Seen in CI: SIGTERM during the URDF load, the
+    KeyboardInterrupt swallowed by trimesh, a TypeError and exit 1.)"""
+    import os
+    import signal
+    import threading
+
+    import app.web.server as server_module
+
+    sig = getattr(signal, name)
+    events: list[str] = []
+
+    class Starting:
+        url = "http://127.0.0.1:0"
+
+        def __init__(self, *args: object, **kwargs: object) -> None:
+            try:
+                os.kill(os.getpid(), sig)  # the signal arrives mid-build
+                time.sleep(0.05)  # (delivered here, on the main thread)
+            except BaseException:  # what trimesh does with it
+                events.append("swallowed")
+
+        def play(self) -> None:
+            events.append("played")
+
+        def stop(self) -> None:
+            events.append("stopped")
+
+    monkeypatch.setattr(server_module, "DemoApp", Starting)
+    before = (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT))
+    rescue = threading.Timer(5.0, os.kill, (os.getpid(), signal.SIGTERM))  # a lost signal
+    rescue.start()
+    try:
+        server_module.serve("two_link_hrc")
+    finally:
+        rescue.cancel()
+    assert events == ["stopped"]
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
