@@ -283,16 +283,18 @@ def docker_docs() -> str:
 
 
 def test_docs_match_the_dockerfile() -> None:
-    text = docker_docs()
+    short, full = docker_docs(), (ROOT / "docs" / "docker.md").read_text()
     port = cmd_port(image_cmd())
-    assert "docker build -t ellipsafe ." in text
-    assert f"docker run --rm --init -p {port}:{port} ellipsafe" in text
-    assert "127.0.0.1" in text and "0.0.0.0" in text
-    assert "no authentication" in text.lower()
+    for text in (short, full):
+        assert "docker build -t ellipsafe ." in text
+        assert f"docker run --rm --init -p {port}:{port} ellipsafe" in text
+        assert "127.0.0.1" in text and "0.0.0.0" in text
+        assert "no authentication" in text.lower()
+    assert "docs/docker.md" in short
     options, _ = healthcheck()
     for key in ("interval", "timeout", "start-period", "retries"):
-        assert f"{key} {options[key]}" in text or f"--{key}={options[key]}" in text, key
-    assert "ELLIPSAFE_ROOT" in text and only("WORKDIR").args in text
+        assert f"{key} {options[key]}" in full or f"--{key}={options[key]}" in full, key
+    assert "ELLIPSAFE_ROOT" in full and only("WORKDIR").args in full
     from app.cli.main import build_parser
 
     args = build_parser().parse_args(["serve"])
