@@ -70,6 +70,10 @@ class FarAway:
             centers=s.centers[:1] + FAR, matrices=s.matrices[:1], velocities=0 * s.velocities[:1]
         )
 
+    def rotations(self, step: int) -> np.ndarray:
+        """The kept ellipsoid's axes, fixed (the set estimators ask for them)."""
+        return self.base.rotations(0)[:1]
+
 
 def _clear_of_worker(scn: Scenario, q: np.ndarray) -> bool:
     """d² ≥ 1 for every link / worker ellipsoid pair, at t = 0 and after the worker's motion."""

@@ -150,3 +150,16 @@ def test_run_one_with_the_set_prediction(monkeypatch: pytest.MonkeyPatch) -> Non
         assert v["link"] and v["agent"] >= 0
     else:
         assert v is None
+
+
+def test_run_one_without_agents_with_the_set_prediction(monkeypatch: pytest.MonkeyPatch) -> None:
+    """"No agents" keeps one far ellipsoid; the set estimators ask for its axes too (they used to
+    get the whole worker's, and the run failed on a shape mismatch)."""
+    try:
+        urdf_packages.package_dir("example-robot-data")
+    except SpecError:
+        pytest.skip("example-robot-data is not installed")
+    monkeypatch.setattr(rb, "MAX_STEPS", 30)
+    r = rb.run_one(("panda", 0, "qp", "none", 1, "set"))
+    assert r["prediction"] == "set" and r["n_steps"] == 30
+    assert r["unsafe_steps"] == 0 and r["max_si"] < 1e-3
