@@ -153,8 +153,8 @@ def test_run_one_with_the_set_prediction(monkeypatch: pytest.MonkeyPatch) -> Non
 
 
 def test_run_one_without_agents_with_the_set_prediction(monkeypatch: pytest.MonkeyPatch) -> None:
-    """"No agents" keeps one far ellipsoid; the set estimators ask for its axes too (they used to
-    get the whole worker's, and the run failed on a shape mismatch)."""
+    """The "no agents" run keeps one far ellipsoid; the set estimators ask for its axes too
+    (they used to get the whole worker's, and the run failed on a shape mismatch)."""
     try:
         urdf_packages.package_dir("example-robot-data")
     except SpecError:
