@@ -1,99 +1,26 @@
-"""The solver backend of the QP (4.37): OSQP's fast path on the compiled problem data, Clarabel
-as its backup (:class:`CompiledOSQP`), and their settings with the measurements behind them."""
+"""The solver backend of the QP (4.37): OSQP's fast path on the compiled problem data
+(:class:`CompiledOSQP`), with Clarabel as its backup (:mod:`planner.optimization.backup`); their
+settings and the measurements behind them are in :mod:`planner.optimization.solver_settings`."""
 
 from __future__ import annotations
 
-import math
 import signal
 import time
 
-import clarabel
 import cvxpy as cp
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from cvxpy.cvxcore.python import canonInterface
 
-# ADMM tolerances with polishing (which recovers the exact active-set solution when it succeeds);
-# every plan is verified on the true SI and the bounds afterwards anyway
-# (planner.optimization.decision). Measured over the 16 runs of the scenario matrix (4 scenarios x
-# QP/QPS x candidates 1/2), with the relax variable at unit cost scale: 1e-5 and 1e-4 gave the same
-# outcomes at about half the ADMM iterations for 1e-4 (ITRI HRC QP: 106 instead of 202 per solve on
-# average).
-#
-# ``max_iter`` is an iteration budget, not a convergence criterion: OSQP either converges within
-# a few hundred warm-started iterations or stalls for thousands on problems whose active rows are
-# nearly parallel (a master robot sweeping across the arm). Those stalls used to run to 10 000
-# iterations (~0.1 s on the two-link robot), return an unconverged iterate and send the robot
-# into its brake fallback although the QP was feasible. Past the budget the same problem data go
-# to Clarabel (an interior-point solver, shipped with CVXPY), whose 10-20 iterations do not
-# depend on the conditioning of the active set: see :meth:`CompiledOSQP.solve`. One Clarabel
-# solve (without iterative refinement, CLARABEL_REFINEMENT) costs about 130-210 ADMM iterations
-# (medians on captured QPs: 126 two_link_rrc, 136 two_link_hrc, 209 itri_rrc), so a solve that
-# runs out of the budget of 300 costs about two to three interior-point solves; it happens about
-# once per contact phase, which Clarabel then solves to its end (ACTIVE_DUAL). Over the 16 runs
-# of the scenario matrix budgets of 200, 300 and 1000 gave the same goals and max SI.
-OSQP_SETTINGS: dict[str, float | int | bool] = {
-    "eps_abs": 1e-4,
-    "eps_rel": 1e-4,
-    "max_iter": 300,
-    "polishing": True,
-    # OSQP 1.x also waits for a small duality gap before it stops (check_dualgap, on by
-    # default). Polishing and the verification of every plan make that test redundant; without
-    # it the median ADMM iterations per replan about halve (two_link_hrc QP 412 -> 188, itri_hrc
-    # QP 100 -> 50) with the same goals and max SI on the 8 candidate-1 runs of the matrix.
-    "check_dualgap": False,
-    # OSQP's default (0) derives the interval of its rho updates from its measured setup time
-    # (adaptive_rho_fraction), so its iterates, and which QPs Clarabel gets, could depend on the
-    # machine and its load. A fixed interval, one update per termination check, makes a solve
-    # depend on its data alone; over the 16 runs of the scenario matrix the outcomes are the same.
-    "adaptive_rho_interval": 25,
-}
-# Clarabel's own tolerances are 1e-8; 1e-7 on feasibility and gap is ample for a plan that is
-# verified on the true SI and rolled out exactly afterwards, and saves a few IPM iterations.
-CLARABEL_TOL = 1e-7
-# Clarabel refines every KKT solve iteratively by default. On the QPs captured from the scenario
-# runs (itri_rrc, two_link_rrc, two_link_hrc) the refinement took a third to two thirds of each
-# Clarabel solve, with the same interior-point iterations and status without it and plans that
-# differ by at most 7e-5 (rad, rad/s): its regularised KKT solves are accurate enough here.
-CLARABEL_REFINEMENT = False
-# Clarabel's Ruiz equilibration off: the rows are normalised already (planner.optimization.decision)
-# and OSQP scales its own copy. Without refinement, on the same captured QPs (3 repetitions,
-# interleaved) the interior-point iterations drop from 12 to 10 (median) and the solve time by 10-12
-# % (itri_rrc 4.15 -> 3.66 ms, two_link_hrc 1.64 -> 1.45 ms), every solve still "Solved".
-CLARABEL_EQUILIBRATION = False
-# A stall lasts as long as the plan rides coupled rows (rows on more than one variable: the
-# safety and look-ahead rows, not the bounds): while Clarabel's last solution has any of them
-# active, the next solve goes straight to Clarabel; once none is active OSQP takes over again,
-# warm-started from that solution. Measured on itri_rrc QP (588 solves, OSQP given its full
-# budget every time): all 35 solves OSQP did not finish had 7 to 12 active coupled rows, while
-# 400 of the 553 it finished had none; probing OSQP with 50 iterations during a stall instead
-# failed 122 times in 123, each costing an update with refactorisation and the iterations.
-ACTIVE_DUAL = 1e-6  # a row is active when its dual exceeds this (relative to the largest, ≥ 1)
-# Clarabel's work grows with every coupled row (on itri_rrc QP the 216 safety rows are three
-# quarters of each interior-point iteration) while a plan rides only a few of them. The backup
-# therefore solves with the coupled rows whose slack at a reference point (OSQP's last iterate
-# of this solve, else the last solution) is at most BACKUP_SLACK (rows are normalised by their
-# gradient, so this is ≈ rad), checks every row it left out on the solution and, if any is
-# violated by more than BACKUP_ROW_TOL, adds every left-out row within BACKUP_SLACK of binding
-# there (the violated ones among them) and solves again (adding the violated rows alone took
-# 95 rounds for 38 backups on itri_hrc at N = 96 QPS, this 73 for 34); after BACKUP_ROUNDS
-# selections it solves with all rows. A relaxation whose optimum satisfies all rows is optimal
-# for the full problem, and an infeasible relaxation proves the full problem infeasible.
-# Measured on 199 consecutive Clarabel QPs of itri_rrc QP (slack at the previous solution):
-# 17 of 216 rows kept (median), one round each, 1.8 ms per backup with its setup against 4.6 ms
-# for all rows, solutions within 1.1e-4 of the full problem's.
-BACKUP_SLACK = 0.1
-# Under a time limit (real-time replans) OSQP stops early enough to leave Clarabel the time of a
-# backup: on itri_rrc a stalled OSQP spent its 300 iterations in about 7.5 of the 10 ms budget,
-# and Clarabel then had no time left to finish the QP. The time kept is the last finished
-# backup's duration (one cut short by its time limit can only raise it), before the first backup
-# BACKUP_COST_ITERS times OSQP's last time per iteration (one Clarabel solve costs about 130-210
-# ADMM iterations, see max_iter above). Every time-limited OSQP solve gives up that reserve, so
-# more QPs go to Clarabel (itri_rrc QPS rt in the bench: 186 Clarabel solves against 107).
-BACKUP_COST_ITERS = 200
-MIN_OSQP_S = 1e-4  # OSQP's time limit is at least this, unless the solve's own is smaller
-BACKUP_ROW_TOL = 1e-6
-BACKUP_ROUNDS = 3
+from planner.optimization.backup import ClarabelBackup
+from planner.optimization.solver_settings import (
+    _NEEDS_BACKUP,
+    _USABLE,
+    ACTIVE_DUAL,
+    BACKUP_COST_ITERS,
+    MIN_OSQP_S,
+)
 
 _STATUS = {
     "solved": "optimal",
@@ -107,32 +34,6 @@ _STATUS = {
 }
 
 
-_USABLE = ("optimal", "optimal_inaccurate", "user_limit")  # statuses whose x is handed on
-# OSQP did not converge, or its infeasibility certificate is inaccurate: on long horizons (N = 100
-# on two_link_hrc) the ill-conditioned QPs gave "primal infeasible inaccurate" for QPs that
-# Clarabel solves, and every replan fell back; no shipped run ever returned it (none fell back)
-_NEEDS_BACKUP = ("optimal_inaccurate", "user_limit", "solver_error", "infeasible_inaccurate")
-_CLARABEL_STATUS = {
-    "Solved": "optimal",
-    "AlmostSolved": "optimal_inaccurate",
-    "PrimalInfeasible": "infeasible",
-    "AlmostPrimalInfeasible": "infeasible_inaccurate",
-    "MaxIterations": "user_limit",
-    "MaxTime": "user_limit",
-}
-
-
-def _clarabel_settings(time_limit: float) -> clarabel.DefaultSettings:
-    """Clarabel's settings for the backup solve (time_limit in s, inf: none)."""
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_feas = settings.tol_gap_abs = settings.tol_gap_rel = CLARABEL_TOL
-    settings.iterative_refinement_enable = CLARABEL_REFINEMENT
-    settings.equilibrate_enable = CLARABEL_EQUILIBRATION
-    settings.time_limit = time_limit
-    return settings
-
-
 def _rides(y: np.ndarray, rows: np.ndarray) -> bool:
     """Whether any of ``rows`` is active in the dual y (above ACTIVE_DUAL, relative)."""
     if not len(rows):
@@ -141,7 +42,7 @@ def _rides(y: np.ndarray, rows: np.ndarray) -> bool:
     return bool(np.any(duals > ACTIVE_DUAL * max(1.0, float(np.abs(y).max()))))
 
 
-class CompiledOSQP:
+class CompiledOSQP(ClarabelBackup):
     """OSQP fed directly from CVXPY's compiled parameter-to-data map.
 
     CVXPY canonicalises a DPP problem once into a ``ParamQuadProg``: a sparse tensor that maps the
@@ -151,12 +52,11 @@ class CompiledOSQP:
     arithmetic once per solve with precomputed index maps: one sparse mat-vec for [A | b], one
     for q, a gather into OSQP's CSC layout (equalities A x = b first, then F x ≤ g, exactly as
     CVXPY's OSQP interface orders them), ``OSQP.update`` in place, and OSQP's own warm start
-    from the last solution. Variable values are written back into the CVXPY variables.
+    from the last solution. Variable values are written back into the CVXPY variables. What OSQP
+    does not finish goes to the Clarabel backup of its base, :class:`ClarabelBackup`.
     """
 
     def __init__(self, problem: cp.Problem, settings: dict[str, float | int | bool]) -> None:
-        from cvxpy.cvxcore.python import canonInterface
-
         self._param_vector = canonInterface.get_parameter_vector
         data, _, _ = problem.get_problem_data(cp.OSQP)
         prog = data[cp.settings.PARAM_PROB]
@@ -353,74 +253,3 @@ class CompiledOSQP:
         values = None if x is None else self.prog.split_solution(x)
         for var in self.variables:  # save_value: the solver's own shapes, no re-validation
             var.save_value(None if values is None else values[var.id])
-
-    def _clarabel(
-        self,
-        P: sp.csc_matrix,
-        q: np.ndarray,
-        A: sp.csc_matrix,
-        upper: np.ndarray,
-        time_limit: float | None,
-        reference: np.ndarray | None = None,
-    ) -> tuple[str, np.ndarray, np.ndarray] | None:
-        """The same QP by Clarabel: A x + s = u with s in {0}^n_eq × R₊^rest (OSQP's rows
-        l = u for the equalities, l = −∞ otherwise, as :meth:`problem_data` builds them),
-        with the coupled rows selected by their slack at ``reference`` (see BACKUP_SLACK;
-        ``None``: all rows).
-
-        Returns (status, x, y) with y OSQP's dual (Clarabel's z, 0 on rows left out: both
-        satisfy P x + q + Aᵀy = 0), or ``None`` if Clarabel itself failed.
-        """
-        t_end = None if time_limit is None else time.perf_counter() + time_limit
-        A_rows = A.tocsr()
-        keep = np.ones(self._n_rows, dtype=bool)
-        if reference is not None and len(self._coupled):
-            slack = upper[self._coupled] - A_rows[self._coupled] @ reference
-            keep[self._coupled] = slack <= BACKUP_SLACK
-        for round_ in range(1, BACKUP_ROUNDS + 2):
-            if round_ > BACKUP_ROUNDS:
-                keep[:] = True  # the selections did not settle: every row
-            rows = np.flatnonzero(keep)
-            left = None if t_end is None else max(t_end - time.perf_counter(), 1e-4)
-            result = self._clarabel_rows(P, q, A_rows[rows].tocsc(), upper[rows], left)
-            self.backup_rounds += 1
-            if result is None:
-                return None
-            status, x, z = result
-            if keep.all() or status not in _USABLE:
-                break  # the full problem, or infeasible / out of time with fewer rows
-            out = self._coupled[~keep[self._coupled]]
-            slack_out = upper[out] - A_rows[out] @ x
-            if not np.any(slack_out < -BACKUP_ROW_TOL):
-                break
-            # a violated row joins with every left-out row almost active at this solution
-            # (slack ≤ BACKUP_SLACK, as the first selection): fewer rounds than the violated alone
-            keep[out[slack_out <= BACKUP_SLACK]] = True
-        y = np.zeros(self._n_rows)
-        y[rows] = z
-        return status, x, y
-
-    def _clarabel_rows(
-        self,
-        P: sp.csc_matrix,
-        q: np.ndarray,
-        A: sp.csc_matrix,
-        b: np.ndarray,
-        time_limit: float | None,
-    ) -> tuple[str, np.ndarray, np.ndarray] | None:
-        """One Clarabel solve of P, q with rows A x + s = b, the first n_eq of them equalities:
-        (status, x, z), or ``None`` if Clarabel failed."""
-        settings = _clarabel_settings(math.inf if time_limit is None else time_limit)
-        cones = [
-            clarabel.ZeroConeT(self._n_eq),
-            clarabel.NonnegativeConeT(A.shape[0] - self._n_eq),
-        ]
-        try:  # a new solver each time: the selected rows, so the sparsity pattern, change
-            sol = clarabel.DefaultSolver(P, q, A, b, cones, settings).solve()
-        except Exception:  # a failed backup leaves OSQP's answer in place
-            return None
-        status = _CLARABEL_STATUS.get(str(sol.status), "solver_error")
-        x, z = np.asarray(sol.x, dtype=float), np.asarray(sol.z, dtype=float)
-        if status == "solver_error" or not np.all(np.isfinite(x)):
-            return None
-        return status, x, z

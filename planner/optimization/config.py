@@ -63,9 +63,10 @@ class PlannerConfig:
             N + lookahead_steps).
         deadline_s: real-time budget of one replan (T_c·Δt in the browser demo), or ``None``
             (no limit: deterministic runs). Each solve gets what is left of it (OSQP leaves
-            a Clarabel backup its time, :data:`planner.optimization.backend.BACKUP_COST_ITERS`);
-            once it is spent no further pass starts and the evasive solve is skipped, so a late
-            replan ends with the best verified plan or a fallback instead of overrunning.
+            a Clarabel backup its time,
+            :data:`planner.optimization.solver_settings.BACKUP_COST_ITERS`); once it is spent no
+            further pass starts and the evasive solve is skipped, so a late replan ends with the
+            best verified plan or a fallback instead of overrunning.
         hard_steps: a horizon longer than this keeps its safety rows hard on the first
             ``hard_steps`` steps only: later steps are soft
             (:data:`planner.optimization.blocks.TAIL_PENALTY`) and a plan is verified on the hard

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cvxpy as cp
 import numpy as np
 
-from planner.optimization.backend import _NEEDS_BACKUP, CLARABEL_TOL, OSQP_SETTINGS, CompiledOSQP
+from planner.optimization.backend import CompiledOSQP
 from planner.optimization.blocks import (
     Order,
     _difference_gram,
@@ -31,6 +31,7 @@ from planner.optimization.blocks import (
     _soft_tail,
     discrete_model,
 )
+from planner.optimization.solver_settings import _NEEDS_BACKUP, CLARABEL_TOL, OSQP_SETTINGS
 
 PAD_RHS = 1.0  # padding rows read 0·z ≤ 1: always satisfied, never active
 RELAX_PENALTY = 1e3  # price of giving up a whole step's back-off

@@ -208,7 +208,7 @@ def test_an_unconverged_osqp_solve_is_finished_by_clarabel(monkeypatch: pytest.M
     """Out of ADMM iterations, the fast path hands the same data to Clarabel: its answer is the
     problem's optimum (CVXPY's own Clarabel solve as reference), and OSQP, warm-started from it
     (primal and dual), needs only its first termination check on the next solve."""
-    import planner.optimization.backend as qp_module
+    import planner.optimization.solver_settings as qp_module
 
     qp = _filled(np.random.default_rng(4))
     G = qp.safety_matrix()
@@ -231,7 +231,8 @@ def test_an_unconverged_osqp_solve_is_finished_by_clarabel(monkeypatch: pytest.M
 def test_a_stall_lasts_while_clarabel_rides_coupled_rows(monkeypatch: pytest.MonkeyPatch) -> None:
     """After OSQP failed, Clarabel keeps solving while its solution has an active coupled row
     (here x₁ + x₂ ≤ b; the bounds do not count); the solve after one without goes to OSQP."""
-    from planner.optimization.backend import OSQP_SETTINGS, CompiledOSQP
+    from planner.optimization.backend import CompiledOSQP
+    from planner.optimization.solver_settings import OSQP_SETTINGS
 
     x = cp.Variable(2)
     c, b = cp.Parameter(2), cp.Parameter()
@@ -266,7 +267,8 @@ def test_under_a_time_limit_osqp_leaves_clarabel_the_time_of_a_backup() -> None:
     """With a time limit OSQP stops early enough for a Clarabel backup to finish: before the
     first backup it leaves BACKUP_COST_ITERS of its last time per iteration, afterwards the
     last backup's duration; without a time limit it has none."""
-    from planner.optimization.backend import BACKUP_COST_ITERS, OSQP_SETTINGS, CompiledOSQP
+    from planner.optimization.backend import CompiledOSQP
+    from planner.optimization.solver_settings import BACKUP_COST_ITERS, OSQP_SETTINGS
 
     x, c = cp.Variable(2), cp.Parameter(2)
     problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [x >= -10, x <= 10])  # no stall
@@ -302,7 +304,8 @@ def test_a_stalled_osqp_under_a_time_limit_leaves_clarabel_time_to_finish(
     """An OSQP that spends its whole time limit without converging (a stall) still leaves the
     backup its reserve, and Clarabel finishes the QP; a finished backup sets the reserve to its
     own duration, one cut short by its time limit never lowers it."""
-    from planner.optimization.backend import OSQP_SETTINGS, CompiledOSQP
+    from planner.optimization.backend import CompiledOSQP
+    from planner.optimization.solver_settings import OSQP_SETTINGS
 
     x, c = cp.Variable(2), cp.Parameter(2)
     problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [x >= -10, x <= 10])
@@ -393,7 +396,7 @@ def _speed_bounded_far_goal() -> CompiledOSQP:
 def test_the_backup_needs_more_rounds_when_binding_rows_were_left_out() -> None:
     """With the zero vector as reference every safety row (slack 0.3 > BACKUP_SLACK there) is
     left out; those that bind at the optimum come back in a second round."""
-    import planner.optimization.backend as qp_module
+    import planner.optimization.solver_settings as qp_module
 
     compiled = _speed_bounded_far_goal()
     P, q, A, _, upper = compiled.problem_data()
@@ -415,7 +418,7 @@ def test_a_further_round_adds_every_almost_active_row_left_out(
     """When a left-out row is violated, the next round takes every left-out row whose slack at
     that solution is at most BACKUP_SLACK, the violated ones and those about to be (one round
     per violated row otherwise: on itri_hrc at N = 96 QPS, 95 rounds for 38 backups before)."""
-    import planner.optimization.backend as qp_module
+    import planner.optimization.solver_settings as qp_module
 
     compiled = _speed_bounded_far_goal()
     P, q, A, _, upper = compiled.problem_data()
@@ -475,7 +478,8 @@ def test_a_failed_backup_while_stalled_goes_back_to_osqp(monkeypatch: pytest.Mon
     """A stall sends the next solve to Clarabel without trying OSQP; if Clarabel then fails
     (an exception, a numerical error) the same solve falls back to OSQP and the stall ends,
     instead of returning no solution and staying stalled."""
-    from planner.optimization.backend import OSQP_SETTINGS, CompiledOSQP
+    from planner.optimization.backend import CompiledOSQP
+    from planner.optimization.solver_settings import OSQP_SETTINGS
 
     x = cp.Variable(2)
     c, b = cp.Parameter(2), cp.Parameter()
