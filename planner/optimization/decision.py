@@ -26,8 +26,9 @@ from planner.model.robot import Robot
 from planner.optimization.config import JOINT_GOAL_LEVER, Goal, PlannerConfig, ReplanResult
 from planner.optimization.fallback import Fallback
 from planner.optimization.linearization import BOUND_INSET, LOOKAHEAD_AGENTS
-from planner.optimization.problem import LONG_HORIZON, QPProblem
+from planner.optimization.problem import QPProblem
 from planner.optimization.selection import QPSSelection
+from planner.optimization.solving import LONG_HORIZON
 
 DEADLINE_RESERVE_S = 1e-3  # of a replan's deadline: kept for verification and the fallbacks
 MIN_SOLVE_S = 2e-4  # the shortest OSQP time limit a pass gets
@@ -127,7 +128,7 @@ class DecisionMaker(QPSSelection, Fallback):
         self._shift_margin()
         if (
             self.prev is not None and cfg.N > LONG_HORIZON
-        ):  # long horizons (planner.optimization.problem):
+        ):  # long horizons (planner.optimization.solving):
             self.qp.shift_warm_start(cfg.Tc)  # the solver's warm start moves with the plan
         z_lin = self.linearization_point(z0)
         eps = cfg.epsilon

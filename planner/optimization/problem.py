@@ -11,36 +11,25 @@ capacity = 2 N_e N_o (every pair, both inequalities); QPS (section 4.6) keeps a 
 fills unused rows with an inactive padding row (0 ≤ 1), so a varying selection keeps one shape.
 
 A solve that OSQP does not converge within its iteration budget is finished by Clarabel, an
-interior-point solver, on the same problem data (:class:`CompiledOSQP`).
+interior-point solver, on the same problem data (the base :class:`QPSolving`, through
+:class:`planner.optimization.backend.CompiledOSQP`).
 """
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
 
-from planner.optimization.backend import CompiledOSQP
-from planner.optimization.blocks import (
-    Order,
-    _difference_gram,
-    _running_sum,
-    _shift_block,
-    _soft_tail,
-    discrete_model,
-)
-from planner.optimization.solver_settings import _NEEDS_BACKUP, CLARABEL_TOL, OSQP_SETTINGS
+from planner.optimization.blocks import _difference_gram, _running_sum, _soft_tail, discrete_model
+from planner.optimization.solving import QPSolving
 
 PAD_RHS = 1.0  # padding rows read 0·z ≤ 1: always satisfied, never active
 RELAX_PENALTY = 1e3  # price of giving up a whole step's back-off
 RELAX_SCALE = float(np.sqrt(RELAX_PENALTY))  # the solver's variable is RELAX_SCALE·ρ_k
 # price per unit of violated look-ahead row (rows normalised by their gradient: ≈ rad of q_(N))
 LOOKAHEAD_PENALTY = 1e3
-# Horizons longer than this are warm-started shifted by T_c (QPProblem.shift_warm_start, called
-# by planner.optimization.decision): the shipped horizons (12, 16) solve exactly as before.
-LONG_HORIZON = 16
 
 
 @dataclass(frozen=True)
@@ -62,8 +51,59 @@ class QPWeights:
     k_q: float = 0.0
 
 
-class QPProblem:
-    """Problem (4.37) for a robot with n joints in an m-dimensional task space.
+def _objective(
+    p: dict[str, cp.Parameter],
+    z: cp.Variable,
+    w: cp.Expression,
+    w_flat: cp.Variable,
+    weights: QPWeights,
+    dt: float,
+    band: list[tuple[cp.Constraint, cp.Constraint, cp.Variable]] | None,
+) -> cp.Expression:
+    """The objective of (4.37) on the states z (N, 2n) and the velocity increments w (N, n),
+    w_flat = vec(w): the position error (4.28), with k_pns > 0 the orientation errors
+    (4.31)/(4.32), the jerk (4.12) and the terms k_v, k_q of :class:`QPWeights` (k_q adds the
+    parameter ``q_goal`` to ``p``).
+
+    ``band``: the sums Σ_k J_k q̇_(k) of (4.24), (4.31), (4.32) as running sums whose rows are
+    appended to it (:func:`_running_sum`); None: one dense row each over the whole horizon.
+    """
+    N, n = w.shape
+    orientation = weights.k_pns > 0
+    if band is not None:  # the same sums as running sums, one step per row (_running_sum)
+        e_p = _running_sum(p["a_pe"], p["B_pe"], z, n, dt, band)
+    else:
+        qd_mid = cp.reshape(z[: N - 1, n:], ((N - 1) * n,), order="C")  # q̇_(1) … q̇_(N−1)
+        e_p = p["a_pe"] + dt * (p["B_pe"] @ qd_mid)  # (4.24)
+    cost = weights.k_p * cp.sum_squares(e_p)  # (4.28)
+    if orientation:
+        a_n, B_n = p["a_pn"] - p["a_pe"], p["B_pn"] - p["B_pe"]
+        a_s, B_s = p["a_ps"] - p["a_pe"], p["B_ps"] - p["B_pe"]
+        if band is not None:
+            e_n = _running_sum(a_n, B_n, z, n, dt, band)
+            e_s = _running_sum(a_s, B_s, z, n, dt, band)
+        else:
+            e_n = a_n + dt * (B_n @ qd_mid)  # (4.31)
+            e_s = a_s + dt * (B_s @ qd_mid)  # (4.32)
+        cost += weights.k_p * weights.k_pns * (cp.sum_squares(e_n) + cp.sum_squares(e_s))
+    # (4.12) with u = w / Δt: Σ_k ‖w_(k) − w_(k−1)‖², w_(−1) = Δt u_(−1). Written as one
+    # constant quadratic form on vec(w) (plus the u_(−1) cross term, linear in w and in the
+    # parameter) so that CVXPY puts it straight into OSQP's P: as sum_squares of the
+    # differences it adds an auxiliary variable and an equality row per entry (84 of each
+    # on the ITRI arm), every ADMM iteration and every interior-point factorisation larger.
+    jerk = cp.quad_form(w_flat, _difference_gram(N, n)) - 2 * dt * (p["u_prev"] @ w[0])
+    cost += (weights.k_u / dt**2) * jerk  # + the constant ‖Δt u_(−1)‖², left out
+    if weights.k_v > 0:
+        cost += weights.k_v * cp.sum_squares(z[N - 1, n:])
+    if weights.k_q > 0:
+        p["q_goal"] = cp.Parameter(n, name="q_goal")
+        cost += weights.k_q * cp.sum_squares(z[N - 1, :n] - p["q_goal"])
+    return cost
+
+
+class QPProblem(QPSolving):
+    """Problem (4.37) for a robot with n joints in an m-dimensional task space, solved through
+    its base :class:`QPSolving`.
 
     Args:
         n: number of joints N_j.
@@ -153,34 +193,7 @@ class QPProblem:
         z, w = self.z, self.w
         self.banded = bool(banded)
         band: list[tuple[cp.Constraint, cp.Constraint, cp.Variable]] = []
-        if self.banded:  # the same sums as running sums, one step per row (_running_sum)
-            e_p = _running_sum(p["a_pe"], p["B_pe"], z, n, dt, band)
-        else:
-            qd_mid = cp.reshape(z[: N - 1, n:], ((N - 1) * n,), order="C")  # q̇_(1) … q̇_(N−1)
-            e_p = p["a_pe"] + dt * (p["B_pe"] @ qd_mid)  # (4.24)
-        cost = weights.k_p * cp.sum_squares(e_p)  # (4.28)
-        if orientation:
-            a_n, B_n = p["a_pn"] - p["a_pe"], p["B_pn"] - p["B_pe"]
-            a_s, B_s = p["a_ps"] - p["a_pe"], p["B_ps"] - p["B_pe"]
-            if self.banded:
-                e_n = _running_sum(a_n, B_n, z, n, dt, band)
-                e_s = _running_sum(a_s, B_s, z, n, dt, band)
-            else:
-                e_n = a_n + dt * (B_n @ qd_mid)  # (4.31)
-                e_s = a_s + dt * (B_s @ qd_mid)  # (4.32)
-            cost += weights.k_p * weights.k_pns * (cp.sum_squares(e_n) + cp.sum_squares(e_s))
-        # (4.12) with u = w / Δt: Σ_k ‖w_(k) − w_(k−1)‖², w_(−1) = Δt u_(−1). Written as one
-        # constant quadratic form on vec(w) (plus the u_(−1) cross term, linear in w and in the
-        # parameter) so that CVXPY puts it straight into OSQP's P: as sum_squares of the
-        # differences it adds an auxiliary variable and an equality row per entry (84 of each
-        # on the ITRI arm), every ADMM iteration and every interior-point factorisation larger.
-        jerk = cp.quad_form(self.w_flat, _difference_gram(N, n)) - 2 * dt * (p["u_prev"] @ w[0])
-        cost += (weights.k_u / dt**2) * jerk  # + the constant ‖Δt u_(−1)‖², left out
-        if weights.k_v > 0:
-            cost += weights.k_v * cp.sum_squares(z[N - 1, n:])
-        if weights.k_q > 0:
-            p["q_goal"] = cp.Parameter(n, name="q_goal")
-            cost += weights.k_q * cp.sum_squares(z[N - 1, :n] - p["q_goal"])
+        cost = _objective(p, z, w, self.w_flat, weights, dt, band if self.banded else None)
 
         # Parameter blocks per step (fast to canonicalise): G_k z_(k) = [Gq_k q_(k); Gz_k z_(k)]
         # with Gq_k (q_only × n) for the rows on q alone and Gz_k ((capacity − q_only) × 2n).
@@ -252,12 +265,12 @@ class QPProblem:
             constraints += [g_z <= p["h"] + sigma_cost / soft_penalty, sigma_cost >= 0]
             cost += cp.sum(sigma_cost)
         self.problem = cp.Problem(cp.Minimize(cost), constraints)
-        self._compiled: CompiledOSQP | None = None
+        self._compiled = None
         self.safety_constraint = constraints[-1]
         assert self.problem.is_dpp()
         # How each variable and constraint is laid out in time (:meth:`shift_warm_start`): id ->
         # (steps, entries per step, flattening order); ids not listed do not move.
-        self._time_layout: dict[int, tuple[int, int, Order]] = {
+        self._time_layout = {
             self.z.id: (N, 2 * n, "F"),  # CVXPY flattens matrices column-major
             self.w_flat.id: (N, n, "C"),
             self.relax_cost.id: (N, 1, "C"),
@@ -279,37 +292,7 @@ class QPProblem:
             self._time_layout[self.tail_cost.id] = (N - self.hard_steps, 1, "C")
         if soft_penalty is not None:
             self._time_layout[sigma_cost.id] = (N, capacity, "C")
-        self._shift_index: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-    def shift_warm_start(self, steps: int) -> None:
-        """Move the solver's warm start (its last primal and dual solution) ``steps`` steps
-        earlier in time, the last step repeated: the next solve starts a new replan, T_c steps
-        later, whose step k is the last one's step k + T_c (as for the linearisation point).
-
-        A warm start from the unshifted solution is off by T_c steps everywhere; on a long
-        horizon ADMM then needs many more iterations (docs/scaling.md).
-        """
-        if self._compiled is None or steps <= 0:
-            return
-        if steps not in self._shift_index:
-            prog = self._compiled.prog
-            ix = np.arange(prog.x.size)
-            for var in self._compiled.variables:
-                layout = self._time_layout.get(var.id)
-                if layout is not None:
-                    start = prog.var_id_to_col[var.id]
-                    ix[start : start + var.size] = start + _shift_block(*layout, steps)
-            iy = np.arange(self._compiled.n_rows)
-            start = 0
-            for con in prog.constraints:
-                layout = self._time_layout.get(con.id)
-                if layout is not None:
-                    iy[start : start + con.size] = start + _shift_block(*layout, steps)
-                start += con.size
-            if start != self._compiled.n_rows:  # not OSQP's row order: leave the duals
-                iy = np.arange(self._compiled.n_rows)
-            self._shift_index[steps] = (ix, iy)
-        self._compiled.shift(*self._shift_index[steps])
+        self._shift_index = {}
 
     @property
     def safety_params(self) -> list[cp.Parameter]:
@@ -336,53 +319,6 @@ class QPProblem:
     def n_equalities(self) -> int:
         """2 N N_j (Table 4.1)."""
         return 2 * self.N * self.n
-
-    def compile(self) -> None:
-        """Canonicalise now (CVXPY, tens of ms) rather than inside the first solve."""
-        if self._compiled is None:
-            self._compiled = CompiledOSQP(self.problem, OSQP_SETTINGS)
-
-    def reset(self) -> None:
-        """Forget the solver's history (warm start and the rest, :meth:`CompiledOSQP.reset`);
-        the compiled problem is kept."""
-        if self._compiled is not None:
-            self._compiled.reset()
-        for var in self.problem.variables():  # CVXPY's own warm start (``fast=False``)
-            var.save_value(None)
-
-    def solve(self, *, fast: bool = True, time_limit: float | None = None) -> str:
-        """Solve with OSQP, warm-started from the previous solution; returns a CVXPY status.
-
-        ``fast`` (default) re-applies the parameters through the map CVXPY compiled once and
-        updates OSQP in place (:class:`CompiledOSQP`); ``fast=False`` goes through
-        ``Problem.solve`` (same problem data, CVXPY's own reduction chain each time), with the
-        same Clarabel backup when OSQP does not converge within its budget.
-        ``time_limit`` (s, fast path only) stops OSQP's iterations after that long (status
-        ``user_limit``, the last iterate kept for the caller to verify).
-        """
-        if fast:
-            self.compile()
-            assert self._compiled is not None
-            return self._compiled.solve(time_limit)
-        try:  # the same two steps through CVXPY's own reduction chain: OSQP, then Clarabel
-            with warnings.catch_warnings():  # an inaccurate OSQP answer is handled right below
-                warnings.filterwarnings("ignore", "Solution may be inaccurate", UserWarning)
-                self.problem.solve(solver=cp.OSQP, warm_start=True, **OSQP_SETTINGS)
-            status = str(self.problem.status)
-        except cp.error.SolverError:
-            status = "solver_error"
-        if status in _NEEDS_BACKUP:
-            tol = {
-                "tol_feas": CLARABEL_TOL,
-                "tol_gap_abs": CLARABEL_TOL,
-                "tol_gap_rel": CLARABEL_TOL,
-            }
-            try:
-                self.problem.solve(solver=cp.CLARABEL, **tol)
-                status = str(self.problem.status)
-            except cp.error.SolverError:
-                return "solver_error"
-        return status
 
     def set_lookahead_rows(self, G: np.ndarray, h: np.ndarray) -> None:
         """Write the look-ahead block G_T (lookahead_rows, n), h_T (lookahead_rows,)."""
