@@ -25,8 +25,9 @@ from planner.agents.estimators import AgentPrediction
 from planner.model.robot import Robot
 from planner.optimization.config import JOINT_GOAL_LEVER, Goal, PlannerConfig, ReplanResult
 from planner.optimization.fallback import Fallback
-from planner.optimization.linearization import BOUND_INSET, LOOKAHEAD_AGENTS
+from planner.optimization.linearization import BOUND_INSET
 from planner.optimization.problem import QPProblem
+from planner.optimization.safety_rows import LOOKAHEAD_AGENTS
 from planner.optimization.selection import QPSSelection
 from planner.optimization.solving import LONG_HORIZON
 

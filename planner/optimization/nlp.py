@@ -18,7 +18,7 @@ from planner.model.robot import Robot
 from planner.optimization.blocks import discrete_model
 from planner.optimization.config import Goal, PlannerConfig, ReplanResult
 from planner.optimization.fallback import Fallback
-from planner.optimization.linearization import momentum_margin, rows_from_terms
+from planner.optimization.safety_rows import momentum_margin, rows_from_terms
 from planner.optimization.verification import rollout
 from planner.safety.index import evaluate
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.optimization.linearization import LinearizedQP, _normalised_rows
+from planner.optimization.linearization import LinearizedQP
 from planner.optimization.problem import PAD_RHS
+from planner.optimization.safety_rows import _normalised_rows
 
 
 class QPSSelection(LinearizedQP):

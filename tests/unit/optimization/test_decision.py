@@ -285,7 +285,7 @@ def test_lookahead_rows_linearise_the_parked_robot_against_the_nearest_agents(
     q_N^0 against one agent moved on at its step-N velocity: gradient by central differences of
     the nonlinear rows, constant term from their value, and the agents kept per (sample, link)
     are the nearest ones, by brute force over all of them."""
-    from planner.optimization.linearization import LOOKAHEAD_AGENTS, _momentum_bound
+    from planner.optimization.safety_rows import LOOKAHEAD_AGENTS, _momentum_bound
 
     scenario = load_scenario("two_link_hrc")  # 8 agent ellipsoids: the selection matters
     sim = Simulation(

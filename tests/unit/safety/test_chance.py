@@ -177,7 +177,7 @@ def test_chance_true_rows_include_the_momentum_margin(two_link_hrc) -> None:
 
 
 def _margin_free_rows(sim, z: np.ndarray, pred: AgentPrediction) -> np.ndarray:
-    from planner.optimization.linearization import rows_from_terms
+    from planner.optimization.safety_rows import rows_from_terms
     from planner.safety.index import evaluate
 
     n, N = sim.robot.n, len(z)
