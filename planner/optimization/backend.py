@@ -155,8 +155,9 @@ class CompiledOSQP(ClarabelBackup):
         When OSQP ends without converging (its iteration budget spent, or "solved inaccurate")
         and time is left, the same data are solved by Clarabel, and OSQP is warm-started from
         that solution. While Clarabel's last solution has active coupled rows (see
-        ACTIVE_DUAL) the next solve goes to Clarabel directly. OSQP's accurate infeasibility
-        certificates are trusted; an inaccurate one goes to Clarabel.
+        ACTIVE_DUAL), or Clarabel last proved the QP infeasible, the next solve goes to
+        Clarabel directly. OSQP's accurate infeasibility certificates are trusted; an
+        inaccurate one goes to Clarabel.
         """
         t_start = time.perf_counter()
         P, q, A, lower, upper = self.problem_data()
@@ -192,7 +193,9 @@ class CompiledOSQP(ClarabelBackup):
                 status, x, y = backup
                 self.last_solver = "clarabel"
                 self.backup_solves += 1
-                self._stalled = status in _USABLE and _rides(y, self._coupled)
+                self._stalled = status == "infeasible" or (
+                    status in _USABLE and _rides(y, self._coupled)
+                )
                 if status in _USABLE and self.solver is not None:
                     self.solver.warm_start(x=x, y=y)
                     self._pending = None

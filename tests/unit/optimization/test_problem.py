@@ -263,6 +263,42 @@ def test_a_stall_lasts_while_clarabel_rides_coupled_rows(monkeypatch: pytest.Mon
     assert compiled.backup_solves == 4
 
 
+def test_after_clarabel_proves_infeasibility_the_next_solve_goes_to_clarabel(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """An infeasible QP that OSQP cannot settle within its iterations (itri_rrc's fallback
+    replans: 300 iterations, then Clarabel's proof) keeps the next solve on Clarabel, whose
+    answer of the infeasible QP again costs no ADMM iterations; once a solution has no active
+    coupled row, OSQP is tried again."""
+    from planner.optimization.solver_settings import OSQP_SETTINGS
+
+    x = cp.Variable(2)
+    c, b = cp.Parameter(2), cp.Parameter()
+    problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [cp.sum(x) <= b, x >= -10, x <= 10])
+    compiled = CompiledOSQP(problem, {**OSQP_SETTINGS, "max_iter": 1})  # OSQP never finishes
+    called: list[bool] = []
+    osqp_solve = compiled._osqp
+
+    def spy(*args: object) -> tuple[str, np.ndarray | None]:
+        called[-1] = True
+        return osqp_solve(*args)
+
+    monkeypatch.setattr(compiled, "_osqp", spy)
+    # (c, b) -> status, and whether OSQP is tried; x₁ + x₂ ≤ −30 contradicts x ≥ −10
+    cases = [
+        ((1.0, 1.0), -30.0, "infeasible", True),  # OSQP fails, Clarabel proves infeasibility
+        ((1.0, 1.0), -30.0, "infeasible", False),  # Clarabel directly
+        ((2.0, 1.0), 5.0, "optimal", False),  # Clarabel directly; the row is inactive
+        ((1.5, 1.0), 5.0, "optimal", True),  # OSQP is tried again
+    ]
+    for c_val, b_val, status, osqp_tried in cases:
+        c.value, b.value = np.array(c_val), b_val
+        called.append(False)
+        assert compiled.solve() == status
+        assert called[-1] == osqp_tried
+    np.testing.assert_allclose(x.value, (1.5, 1.0), atol=1e-6)
+
+
 def test_under_a_time_limit_osqp_leaves_clarabel_the_time_of_a_backup() -> None:
     """With a time limit OSQP stops early enough for a Clarabel backup to finish: before the
     first backup it leaves BACKUP_COST_ITERS of its last time per iteration, afterwards the
