@@ -17,7 +17,8 @@ import timeit
 import numpy as np
 
 from planner.model.robot import Robot, load_robot
-from planner.safety.index import SafetyParams, evaluate, numerical_gradients
+from planner.safety.index import SafetyParams, evaluate
+from planner.safety.numerical import numerical_gradients
 
 TARGET_MS = 1.0
 

@@ -14,7 +14,7 @@ import numpy as np
 from app.bench.cases import Capture
 from app.bench.timing import SolverTimer
 from planner import DecisionMaker, RunOptions, SafetyParams, evaluate, load_scenario
-from planner.safety.index import numerical_gradients
+from planner.safety.numerical import numerical_gradients
 from planner.simulation import make_decision_maker, planner_config
 
 

@@ -21,7 +21,8 @@ from planner.model import urdf_packages
 from planner.model.fit import collision_points, default_groups, fit_robot, hull_vertices, mvee
 from planner.model.kinematics import Chain, rpy_matrix
 from planner.model.robot import Robot, load_robot
-from planner.safety.index import SafetyParams, evaluate, numerical_gradients
+from planner.safety.index import SafetyParams, evaluate
+from planner.safety.numerical import numerical_gradients
 
 try:
     urdf_packages.package_dir("example-robot-data")

@@ -15,9 +15,9 @@ from planner.safety.index import (
     SafetyParams,
     SafetyTerms,
     evaluate,
-    numerical_gradients,
     safety_index,
 )
+from planner.safety.numerical import numerical_gradients
 
 ROBOTS = ("two_link", "itri_7dof")
 
