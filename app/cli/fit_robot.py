@@ -1,8 +1,8 @@
 """``ellipsafe fit-robot URDF --out robots/NAME.toml``: a robot spec with fitted ellipsoids.
 
-The numerics are in :mod:`planner.model.fit`; this module reads the arguments, writes the spec,
-loads it back as the planner would (so a spec that cannot be used is never left looking valid) and
-prints one line per ellipsoid coordinate.
+The numerics are in :mod:`planner.model.fit` and the spec's text in :mod:`planner.model.fit_spec`;
+this module reads the arguments, writes the spec, loads it back as the planner would (so a spec
+that cannot be used is never left looking valid) and prints one line per ellipsoid coordinate.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from planner.exceptions import EllipsafeError, SpecError
 from planner.model import urdf_packages
 
 #: default acceleration limit per joint: this many times its URDF velocity limit (1/s), for the
-#: help text without importing the fit (planner.model.fit.ACC_PER_VELOCITY, checked equal in
+#: help text without importing the fit (planner.model.fit_spec.ACC_PER_VELOCITY, checked equal in
 #: tests/integration/test_real_arms.py)
 ACC_PER_VELOCITY = 10.0
 
@@ -108,12 +108,12 @@ def _urdf_reference(urdf: str, out: Path) -> str:
 def cmd_fit_robot(args: argparse.Namespace) -> int:
     """Fit the URDF's links, write the spec (checked by loading it) and print the fit."""
     # yourdfpy, trimesh and SciPy's hull (~1 s) only when a robot is fitted
-    from planner.model.fit import ACC_PER_VELOCITY as fit_acc_per_velocity
-    from planner.model.fit import (
+    from planner.model.fit import fit_robot
+    from planner.model.fit_spec import ACC_PER_VELOCITY as fit_acc_per_velocity
+    from planner.model.fit_spec import (
         ACC_RULE_DOC,
         default_acceleration,
         default_ee_link,
-        fit_robot,
         spec_toml,
     )
     from planner.model.robot import load_robot

@@ -10,14 +10,22 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-from xml.etree import ElementTree
 
 import numpy as np
 
 from planner.exceptions import SpecError
 from planner.model import urdf_packages
+from planner.model.fit_spec import robot_fields
 from planner.model.jacobians import jacobian_columns, skew
 from planner.model.kinematics import Chain, rpy_matrix
+from planner.model.spec_checks import (
+    SPEC_KEYS,
+    SPEC_MAX_MAGNITUDE,
+    check_chain,
+    check_spec_keys,
+    check_urdf_xml,
+    number_list,
+)
 from planner.scenario.paths import ROBOTS_DIR
 from planner.scenario.tomlio import read_toml
 
@@ -108,8 +116,6 @@ class Robot:
     @classmethod
     def from_urdf(cls, urdf: str | Path, **fit: Any) -> Robot:
         """What ``ellipsafe fit-robot`` writes, without the file (``fit``: see robot_fields)."""
-        from planner.model.fit import robot_fields  # fit.py builds on this module
-
         return cls(**robot_fields(urdf, **fit))
 
     @property
@@ -260,91 +266,6 @@ def _like(qd: np.ndarray, q: np.ndarray) -> np.ndarray:
     return qd if qd.shape == np.shape(q) else np.broadcast_to(qd, np.shape(q))
 
 
-def _number_list(path: Path, key: str, value: object, length: int | None = None) -> np.ndarray:
-    if not isinstance(value, list) or not all(
-        isinstance(v, int | float) and not isinstance(v, bool) for v in value
-    ):
-        raise SpecError(f"{path}: {key} must be a list of numbers, got {value!r}")
-    arr = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(arr)):
-        raise SpecError(f"{path}: {key} must be finite, got {value!r}")
-    if np.any(np.abs(arr) > SPEC_MAX_MAGNITUDE):
-        raise SpecError(f"{path}: {key} entries must be within ±{SPEC_MAX_MAGNITUDE:g}")
-    if length is not None and len(arr) != length:
-        raise SpecError(f"{path}: {key} must have {length} entries, got {len(arr)}")
-    return arr
-
-
-def _check_urdf_xml(urdf_path: Path) -> None:
-    """Well-formed XML, and a complete <limit> on every revolute joint.
-
-    Checked before :meth:`Chain.from_urdf` (whose parser logs its own errors to stderr and reads a
-    missing <limit> or velocity="0" as "unbounded"; the URDF spec requires both for revolute
-    joints).
-    """
-    try:
-        root = ElementTree.parse(urdf_path).getroot()
-    except (ElementTree.ParseError, OSError) as exc:
-        raise SpecError(f"{urdf_path}: cannot parse URDF ({exc})") from None
-    for joint in root.iter("joint"):
-        if joint.get("type") != "revolute":
-            continue
-        name = joint.get("name")
-        limit = joint.find("limit")
-        if limit is None:
-            raise SpecError(
-                f"{urdf_path}: joint {name!r} limit: missing (a revolute joint needs one)"
-            )
-        for key in ("lower", "upper", "velocity"):
-            if limit.get(key) is None:
-                raise SpecError(f"{urdf_path}: joint {name!r} limit: missing {key}")
-        try:
-            velocity = float(limit.get("velocity", ""))
-        except ValueError:
-            raise SpecError(
-                f"{urdf_path}: joint {name!r} limit: velocity must be a number"
-            ) from None
-        if not velocity > 0:
-            raise SpecError(f"{urdf_path}: joint {name!r} limit: velocity must be positive")
-
-
-def _check_chain(urdf_path: Path, chain: Chain) -> None:
-    """Joint limits and geometry of a parsed URDF: one SpecError naming the joint."""
-    if chain.n == 0:
-        raise SpecError(f"{urdf_path}: no revolute joint")
-    for j, name in enumerate(chain.joint_names):
-        lo, hi, vel = chain.lower[j], chain.upper[j], chain.velocity[j]
-        if not lo < hi:  # also NaN
-            raise SpecError(
-                f"{urdf_path}: joint {name!r} limit: lower ({lo:g}) must be below upper ({hi:g})"
-            )
-        if not vel > 0:  # also NaN
-            raise SpecError(f"{urdf_path}: joint {name!r} limit: velocity must be positive")
-        if not np.all(np.isfinite(chain.joint_axis[j])):
-            raise SpecError(f"{urdf_path}: joint {name!r} axis: must be a non-zero finite vector")
-    if not np.all(np.isfinite(chain.joint_offset)) or not np.all(np.isfinite(chain.link_offset)):
-        raise SpecError(f"{urdf_path}: origin: every xyz and rpy must be finite")
-
-
-#: Largest |value| of a list in a robot spec (m, m/s², …): 1e300 overflowed the safety index.
-SPEC_MAX_MAGNITUDE = 1e4
-#: The keys a robot spec may have, per table (a misspelt key is an error, not ignored).
-SPEC_KEYS = {
-    "": {"name", "urdf", "task_dim", "ee_link", "limits", "ellipsoids", "hold"},
-    "limits.": {"acceleration"},
-    "ellipsoids[].": {"link", "origin", "radii", "mass", "rpy"},
-}
-
-
-def _check_spec_keys(path: Path, table: dict, prefix: str, allowed: set[str]) -> None:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise SpecError(
-            f"{path}: {prefix}{unknown[0]}: unknown key (expected one of: "
-            f"{', '.join(sorted(allowed))})"
-        )
-
-
 def load_robot(name_or_path: str | Path) -> Robot:
     """Load ``robots/<name>.toml`` (or a spec file path) and its URDF.
 
@@ -360,7 +281,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
             known = ", ".join(sorted(p.stem for p in ROBOTS_DIR.glob("*.toml")))
             raise SpecError(f"unknown robot {str(name_or_path)!r}; known robots: {known}")
     data = read_toml(path, "robot spec")
-    _check_spec_keys(path, data, "", SPEC_KEYS[""])
+    check_spec_keys(path, data, "", SPEC_KEYS[""])
 
     def get(
         key: str, kind: type | tuple[type, ...], table: dict = data, prefix: str = ""
@@ -379,7 +300,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
         raise SpecError(f"{path}: urdf: {exc}") from None
     if not urdf_path.exists():
         raise SpecError(f"{path}: urdf: no such file {urdf_path}")
-    _check_urdf_xml(urdf_path)
+    check_urdf_xml(urdf_path)
     hold_table = data.get("hold", {})
     if not isinstance(hold_table, dict) or not all(
         isinstance(v, int | float) and not isinstance(v, bool) for v in hold_table.values()
@@ -390,7 +311,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
             chain = Chain.from_urdf(urdf_path, {str(k): float(v) for k, v in hold_table.items()})
         except SpecError as exc:
             raise SpecError(f"{path}: {exc}") from None
-    _check_chain(urdf_path, chain)
+    check_chain(urdf_path, chain)
     task_dim = int(get("task_dim", int))
     if task_dim not in (2, 3):
         raise SpecError(f"{path}: task_dim must be 2 or 3, got {task_dim}")
@@ -401,8 +322,8 @@ def load_robot(name_or_path: str | Path) -> Robot:
             raise
         raise SpecError(f"{path}: ee_link: {exc}") from None
     limits = get("limits", dict)
-    _check_spec_keys(path, limits, "limits.", SPEC_KEYS["limits."])
-    acc = _number_list(path, "limits.acceleration", limits.get("acceleration"), chain.n)
+    check_spec_keys(path, limits, "limits.", SPEC_KEYS["limits."])
+    acc = number_list(path, "limits.acceleration", limits.get("acceleration"), chain.n)
     if np.any(acc <= 0):
         raise SpecError(f"{path}: limits.acceleration must be positive")
     ells = get("ellipsoids", list)
@@ -413,13 +334,13 @@ def load_robot(name_or_path: str | Path) -> Robot:
         pre = f"ellipsoids[{k}]."
         if not isinstance(ell, dict):
             raise SpecError(f"{path}: ellipsoids[{k}] must be a table")
-        _check_spec_keys(path, ell, pre, SPEC_KEYS["ellipsoids[]."])
+        check_spec_keys(path, ell, pre, SPEC_KEYS["ellipsoids[]."])
         try:
             links.append(chain.link_index(str(get("link", str, ell, pre))))
         except SpecError as exc:
             raise SpecError(f"{path}: {pre}link: {exc}") from None
-        origins.append(_number_list(path, pre + "origin", ell.get("origin"), 3))
-        r = _number_list(path, pre + "radii", ell.get("radii"), task_dim)
+        origins.append(number_list(path, pre + "origin", ell.get("origin"), 3))
+        r = number_list(path, pre + "radii", ell.get("radii"), task_dim)
         if np.any(r <= 0):
             raise SpecError(f"{path}: {pre}radii must be positive, got {r.tolist()}")
         with np.errstate(over="ignore", divide="ignore"):
@@ -427,7 +348,7 @@ def load_robot(name_or_path: str | Path) -> Robot:
         if not np.all(np.isfinite(inv_l2) & (inv_l2 > 0)):
             raise SpecError(f"{path}: {pre}radii out of range (1/r² must be finite and non-zero)")
         radii.append(r)
-        rpy = _number_list(path, pre + "rpy", ell.get("rpy", [0.0, 0.0, 0.0]), 3)
+        rpy = number_list(path, pre + "rpy", ell.get("rpy", [0.0, 0.0, 0.0]), 3)
         if task_dim == 2 and np.any(rpy[:2] != 0.0):
             raise SpecError(f"{path}: {pre}rpy: a planar robot's ellipsoid turns about z only")
         rpys.append(rpy)

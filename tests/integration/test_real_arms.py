@@ -339,7 +339,7 @@ def test_robot_from_urdf_equals_the_committed_spec(name: str, urdf: str, fit: di
     """``Robot.from_urdf`` (no file) gives the robot that ``fit-robot``'s committed spec loads
     as, field for field, and the same forward kinematics."""
     from app.cli.fit_robot import ACC_PER_VELOCITY as cli_rule
-    from planner.model.fit import ACC_PER_VELOCITY
+    from planner.model.fit_spec import ACC_PER_VELOCITY
 
     assert cli_rule == ACC_PER_VELOCITY  # the help text's rule is the fit's
     spec = load_robot(name)
