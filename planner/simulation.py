@@ -4,7 +4,9 @@
 The same :class:`Simulation` drives the headless run, the benchmark, the sweeps and the browser.
 Every T_c steps the sensor reads the world (ground truth plus optional noise), the estimator
 predicts the agents over the horizon and the decision-making block replans; in between, the
-controller tracks the plan ideally (z_(k+1) = A_d z_(k) + B_d u_(k), (4.8)).
+controller tracks the plan ideally (z_(k+1) = A_d z_(k) + B_d u_(k), (4.8)). The estimator of
+exact sensing comes from :mod:`planner.estimation`, the response to a stall from
+:mod:`planner.stall_response`.
 """
 
 from __future__ import annotations
@@ -17,26 +19,21 @@ from typing import Any
 import numpy as np
 
 from planner.agents.bounds_check import BoundsMonitor
-from planner.agents.estimators import (
-    AgentMeasurement,
-    AgentPrediction,
-    Estimator,
-    JointSpaceEstimator,
-    TaskSpaceEstimator,
-)
-from planner.agents.set_estimators import JointSpaceSetEstimator, TaskSpaceSetEstimator
+from planner.agents.estimators import AgentMeasurement, AgentPrediction, Estimator
 from planner.agents.set_margin import inside_set
 from planner.agents.world import as_master
-from planner.exceptions import SpecError
-from planner.model.ik import solve_ik
+from planner.estimation import axes_of, exact_sensing_estimator, prime_set_estimator
+from planner.model.robot import Robot
 from planner.optimization.config import Goal, Planner, PlannerConfig, ReplanResult
 from planner.optimization.decision import DecisionMaker
 from planner.optimization.fallback import brake_inputs
+from planner.optimization.nlp import NLPDecisionMaker
 from planner.optimization.problem import QPWeights
 from planner.optimization.verification import rollout
-from planner.run_log import BLOCKED_SI_FRACTION, GOAL_TOL, REST_TOL, RunLog, StepRecord
+from planner.run_log import GOAL_TOL, REST_TOL, RunLog, StepRecord
 from planner.safety.index import SafetyParams, evaluate
 from planner.scenario.loader import Scenario
+from planner.stall_response import StallResponse
 
 PREDICTIONS = ("set", "point")
 #: The agent prediction of a run that names none (RunOptions, the CLI, the browser), wherever
@@ -69,16 +66,6 @@ class RunOptions:
     # the dissertation's section 4.2). None: DEFAULT_PREDICTION where the sensing can take a
     # set, else point (Simulation.default_prediction); the simulation's options hold the choice.
     prediction: str | None = None
-
-
-def axes_of(snapshot: Any, agents: Any, step: int) -> np.ndarray | None:
-    """The agents' axes at ``step``: the snapshot's, else the model's, else None."""
-    if getattr(snapshot, "rotations", None) is not None:
-        return snapshot.rotations
-    try:
-        return agents.rotations(step)
-    except AttributeError:  # a model without axes: the containment uses eigenvectors
-        return None
 
 
 def planner_config(scenario: Scenario, options: RunOptions) -> PlannerConfig:
@@ -114,13 +101,48 @@ def make_decision_maker(scenario: Scenario, config: PlannerConfig) -> Planner:
     """The decision-making block for the chosen formulation (QP / QPS or NLP)."""
     goal = Goal(scenario.goal_pos, scenario.goal_normal, scenario.goal_sliding, scenario.q_goal)
     if config.formulation == "nlp":
-        from planner.optimization.nlp import NLPDecisionMaker
-
         return NLPDecisionMaker(scenario.robot, config, goal, scenario.agents.n_agents)
     return DecisionMaker(scenario.robot, config, goal, scenario.agents.n_agents)
 
 
-class Simulation:
+def emergency_plan(
+    z0: np.ndarray, robot: Robot, config: PlannerConfig, exc: Exception
+) -> ReplanResult:
+    """The plan of a replan that raised ``exc``: brake from the state z0 (the loop never dies)."""
+    n = robot.n
+    u = brake_inputs(z0[n:], robot.acc_limit, config.dt, config.N)
+    z = rollout(z0, u, config.dt)
+    return ReplanResult(
+        z=z,
+        u=u,
+        status=f"error: {type(exc).__name__}: {exc}",
+        fallback="brake",
+        n_safety_constraints=0,
+        passes=0,
+        time_s=0.0,
+        linearize_s=0.0,
+        solve_s=0.0,
+        max_si=float("nan"),
+    )
+
+
+def replan_entry(step: int, result: ReplanResult) -> dict[str, Any]:
+    """The entry of ``RunLog.replans`` of the replan at control step ``step``."""
+    return {
+        "step": step,
+        "time_s": result.time_s,
+        "linearize_s": result.linearize_s,
+        "solve_s": result.solve_s,
+        "n_safety_constraints": result.n_safety_constraints,
+        "status": result.status,
+        "fallback": result.fallback,
+        "passes": result.passes,
+        "deadline_hit": result.deadline_hit,
+        "binding": None if result.binding is None else list(result.binding),
+    }
+
+
+class Simulation(StallResponse):
     """One robot, one scenario, one receding-horizon run.
 
     Args:
@@ -161,7 +183,7 @@ class Simulation:
         self.decision.reset()  # and a stall's own goal configuration back to the stored one
         self.decision.goal = dataclasses.replace(self.decision.goal, q=self.scenario.q_goal)
         self.monitor = BoundsMonitor(self.scenario)
-        self._prime_set_estimator()
+        prime_set_estimator(self.estimator, self.scenario, self.config.N)
 
     def default_prediction(self) -> str:
         """The prediction of options that name none: :data:`DEFAULT_PREDICTION` (exact sensing
@@ -177,42 +199,14 @@ class Simulation:
         """The estimation block of this simulation (exact sensing here; noise in subclasses)."""
         return self.exact_estimator()
 
-    def _prime_set_estimator(self) -> None:
-        """A set estimator first measures the agents one sensor period before the start (the
-        sensor runs before the robot moves): without a velocity the set is every velocity up to
-        v_max and the first replan could only brake."""
-        est, agents, Tc, N = self.estimator, self.scenario.agents, self.scenario.Tc, self.config.N
-        if isinstance(est, TaskSpaceSetEstimator):
-            snap = agents.snapshot(-Tc)
-            est.predict(AgentMeasurement(snap.centers, snap.matrices, agents.rotations(-Tc)), N)
-        elif isinstance(est, JointSpaceSetEstimator):
-            est.predict(AgentMeasurement(q=as_master(agents).joint_position(-Tc)), N)
-
     def exact_estimator(self) -> Estimator:
         """The estimation block for exact sensing: the predictor ``options.estimator`` of the
         agent centres (4.1)–(4.3) or of the master's joints (4.4)–(4.5)."""
-        agents, sc = self.scenario.agents, self.scenario
         if self.options.prediction not in PREDICTIONS:
             raise ValueError(
                 f"prediction must be one of {PREDICTIONS}, got {self.options.prediction!r}"
             )
-        if agents.kind == "robot":
-            master = as_master(agents)
-
-            def through_fk(
-                q_m: np.ndarray, qd_m: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-                centers, matrices = master.ellipsoids_from_joints(q_m)
-                return centers, matrices, master.ellipsoid_velocities(q_m, qd_m)
-
-            if self.options.prediction == "set":
-                return JointSpaceSetEstimator(
-                    sc.dt, sc.Tc, sc.agent_bounds, master.robot, through_fk, master.base_rot
-                )
-            return JointSpaceEstimator(sc.dt, sc.Tc, through_fk, mode=self.options.estimator)
-        if self.options.prediction == "set":
-            return TaskSpaceSetEstimator(sc.dt, sc.Tc, sc.agent_bounds)
-        return TaskSpaceEstimator(sc.dt, sc.Tc, self.options.estimator)
+        return exact_sensing_estimator(self.scenario, self.prediction_kind, self.options.estimator)
 
     def set_options(self, options: RunOptions) -> None:
         """Switch formulation / candidate / S_a / k_msi / prediction; takes effect at the next
@@ -237,7 +231,8 @@ class Simulation:
         if estimator is not None:
             self.estimator = estimator
             if self.step_index == 0:  # later the past is not asked for: the first replan
-                self._prime_set_estimator()  # covers every velocity within the bounds
+                # covers every velocity within the bounds
+                prime_set_estimator(self.estimator, self.scenario, self.config.N)
         if self.log.stall.joint_goal_step is not None:
             self.decision.attract_joint_goal(True)  # the attraction this run switched on stays on
 
@@ -277,39 +272,9 @@ class Simulation:
         try:
             result = self.decision.replan(self.z, self.u_prev, self.prediction)
         except Exception as exc:  # the loop never dies: brake and record why
-            result = self._emergency(exc)
+            result = emergency_plan(self.z, self.robot, self.config, exc)
         self.plan, self.plan_offset = result, 0
-        self.log.replans.append(
-            {
-                "step": self.step_index,
-                "time_s": result.time_s,
-                "linearize_s": result.linearize_s,
-                "solve_s": result.solve_s,
-                "n_safety_constraints": result.n_safety_constraints,
-                "status": result.status,
-                "fallback": result.fallback,
-                "passes": result.passes,
-                "deadline_hit": result.deadline_hit,
-                "binding": None if result.binding is None else list(result.binding),
-            }
-        )
-
-    def _emergency(self, exc: Exception) -> ReplanResult:
-        n = self.robot.n
-        u = brake_inputs(self.z[n:], self.robot.acc_limit, self.config.dt, self.config.N)
-        z = rollout(self.z, u, self.config.dt)
-        return ReplanResult(
-            z=z,
-            u=u,
-            status=f"error: {type(exc).__name__}: {exc}",
-            fallback="brake",
-            n_safety_constraints=0,
-            passes=0,
-            time_s=0.0,
-            linearize_s=0.0,
-            solve_s=0.0,
-            max_si=float("nan"),
-        )
+        self.log.replans.append(replan_entry(self.step_index, result))
 
     def true_safety(self, z: np.ndarray, snapshot: Any) -> tuple[float, float, float]:
         """SI with its k_dsi·DSI and k_msi·MSI terms of the worst pair, on ground truth."""
@@ -390,43 +355,6 @@ class Simulation:
             rotations,
         )
         return index, bool(np.all(ok))
-
-    def _watch_stall(self, dist: float, qdist: float, si: float) -> None:
-        """A stall with nothing blocking the robot switches the joint-space attraction on (the
-        task-space cost (4.11) has local minima, e.g. on joint limits); a second one, or one
-        without a goal configuration to attract to, marks the run ``stuck``."""
-        mon, k = self.log.stall, self.step_index
-        if not mon.update(k, dist, qdist, si):
-            return
-        if mon.max_si >= BLOCKED_SI_FRACTION * self.config.safety.S_a:
-            # waiting for an agent: not stuck; the next window judges afresh (without the restart
-            # an agent that came near once kept every later stall "blocked")
-            mon.restart(k, dist, qdist)
-            return
-        if mon.joint_goal_step is None:
-            self._goal_configuration_nearby()
-        if mon.joint_goal_step is None and self.decision.attract_joint_goal(True):
-            mon.joint_goal_step = k
-        else:
-            mon.stuck_step = k  # the latest stall
-        mon.restart(k, dist, qdist)
-
-    def _goal_configuration_nearby(self) -> None:
-        """Attract to the goal pose's IK solution nearest the stalled configuration (a local
-        solve from it), when there is one within the limits, instead of the stored q_goal,
-        which may lie on another IK branch: attracted there, an arm 1–4 cm from the goal on its
-        own branch was dragged 0.4–0.65 m away (docs/real_arms.md, defect C)."""
-        sc, n = self.scenario, self.robot.n
-        planar = self.robot.task_dim == 2
-        try:
-            ik = solve_ik(
-                self.robot, sc.goal_pos, q_seed=self.z[:n], restarts=0,
-                normal=None if planar else sc.goal_normal,
-                sliding=None if planar else sc.goal_sliding,
-            )  # fmt: skip
-        except SpecError:
-            return  # no solution from here: the stored configuration stays
-        self.decision.goal = dataclasses.replace(self.decision.goal, q=ik.q)
 
     def at_goal(self, z: np.ndarray) -> bool:
         n = self.robot.n
