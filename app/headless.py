@@ -12,6 +12,7 @@ from typing import Any
 from tqdm import tqdm
 
 from app.output import writable_folder
+from app.plots import write_plots
 from app.report import log_document, write_run
 from planner import RunOptions, Scenario, Simulation, load_scenario, summarize
 from planner.agents.noise import CHANCE_MODES, DEFAULT_ALPHA, make_noisy_simulation
@@ -104,9 +105,6 @@ def run_headless(args: argparse.Namespace) -> int:
     doc = log_document(sim, noise=noise)
     write_run(out, doc)
     if args.plots:
-        # matplotlib (0.6 s to import) only for --plots
-        from app.plots import write_plots
-
         write_plots(doc, out)
     print(summary_line(sim, scenario, args.formulation, out))
     errors = [r["status"] for r in sim.log.replans if str(r["status"]).startswith("error")]

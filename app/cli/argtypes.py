@@ -117,7 +117,6 @@ def mode_list(text: str) -> list[str]:
 
 def scheduler_address(text: str) -> str:
     """A Dask scheduler address, e.g. tcp://host:8786 (a port is required)."""
-    # Dask is imported only when --scheduler is given (0.6 s; the other commands never need it)
     from distributed.comm import parse_address, parse_host_port
 
     try:

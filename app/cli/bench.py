@@ -129,7 +129,6 @@ def scaling_config_from_args(args: argparse.Namespace) -> ScalingConfig:
 def cmd_bench(args: argparse.Namespace) -> int:
     """Run the bench, write bench.md / bench.csv, print the table and the machine (or, with
     ``--scaling``, the scaling bench: scaling.md, .csv, .json, .png in the same folder)."""
-    # the planner, CVXPY and matplotlib (~2 s) are imported when a bench starts, not for the parser
     from app.bench import report, runner, scaling, scaling_report
 
     if args.scaling:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+import planner
 from planner.exceptions import EllipsafeError, SpecError
 from planner.model import urdf_packages
 
@@ -107,7 +108,6 @@ def _urdf_reference(urdf: str, out: Path) -> str:
 
 def cmd_fit_robot(args: argparse.Namespace) -> int:
     """Fit the URDF's links, write the spec (checked by loading it) and print the fit."""
-    # yourdfpy, trimesh and SciPy's hull (~1 s) only when a robot is fitted
     from planner.model.fit import fit_robot
     from planner.model.fit_spec import ACC_PER_VELOCITY as fit_acc_per_velocity
     from planner.model.fit_spec import (
@@ -116,7 +116,6 @@ def cmd_fit_robot(args: argparse.Namespace) -> int:
         default_ee_link,
         spec_toml,
     )
-    from planner.model.robot import load_robot
 
     out = Path(args.out)
     if out.suffix != ".toml":
@@ -146,7 +145,7 @@ def cmd_fit_robot(args: argparse.Namespace) -> int:
     tmp = out.with_name(f".{out.stem}.fit-robot.toml")  # checked before it replaces --out
     tmp.write_text(text, encoding="utf-8")
     try:
-        load_robot(tmp)
+        planner.load_robot(tmp)
     except SpecError:
         tmp.unlink(missing_ok=True)
         raise

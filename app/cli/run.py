@@ -106,7 +106,6 @@ def add_noise_arguments(parser: argparse.ArgumentParser) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run the scenario headless (see :func:`app.headless.run_headless`)."""
-    # the planner (NumPy, CVXPY: ~1.5 s) is imported when a run starts, not for the parser
     from app.headless import run_headless
 
     return run_headless(args)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import socket
 
+import planner
 from app.cli.argtypes import add_prediction_argument, port
 from planner.exceptions import EllipsafeError
 
@@ -33,11 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """Check the scenario and the address, then serve until interrupted."""
-    # the planner and viser (~2.5 s) are imported when the demo starts, not for the parser
     from app.web.server import serve
-    from planner import load_scenario
 
-    load_scenario(args.scenario)  # a bad name fails here, with one line
+    planner.load_scenario(args.scenario)  # a bad name fails here, with one line
     check_bind(args.host, args.port)  # viser would retry other ports forever
     serve(args.scenario, host=args.host, port=args.port, loop=args.loop, prediction=args.prediction)
     return 0

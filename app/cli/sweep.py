@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import planner
 from app.cli.argtypes import (
     DEFAULT_ALPHA,
     MAX_SEEDS,
@@ -127,11 +128,9 @@ def sweep_command(args: argparse.Namespace) -> str:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run the sweep (:func:`app.sweep.campaign.run_campaign`) into ``--out``."""
-    # the planner and Dask (~2 s) are imported when a sweep starts, not for the parser
     from app.sweep.campaign import run_campaign
-    from planner import load_scenario
 
-    scenario = load_scenario(args.scenario)  # a bad name fails here, with one line
+    scenario = planner.load_scenario(args.scenario)  # a bad name fails here, with one line
     target = args.out or Path("runs") / f"sweep_{scenario.name}"
     created = new_folders(target)
     out = writable_folder(target)
