@@ -21,7 +21,8 @@ from planner.model import urdf_packages
 from planner.model.fit import collision_points, default_groups, fit_robot, hull_vertices, mvee
 from planner.model.kinematics import Chain, rpy_matrix
 from planner.model.robot import Robot, load_robot
-from planner.safety.index import SafetyParams, evaluate, numerical_gradients
+from planner.safety.index import SafetyParams, evaluate
+from planner.safety.numerical import numerical_gradients
 
 try:
     urdf_packages.package_dir("example-robot-data")
@@ -338,7 +339,7 @@ def test_robot_from_urdf_equals_the_committed_spec(name: str, urdf: str, fit: di
     """``Robot.from_urdf`` (no file) gives the robot that ``fit-robot``'s committed spec loads
     as, field for field, and the same forward kinematics."""
     from app.cli.fit_robot import ACC_PER_VELOCITY as cli_rule
-    from planner.model.fit import ACC_PER_VELOCITY
+    from planner.model.fit_spec import ACC_PER_VELOCITY
 
     assert cli_rule == ACC_PER_VELOCITY  # the help text's rule is the fit's
     spec = load_robot(name)
