@@ -132,13 +132,17 @@ def test_ratio_report() -> None:
     assert rep["ratio_median"] == pytest.approx(0.008 / 0.005)
 
 
-def test_run_one_with_the_set_prediction(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A short real run (the UR5's first pair, with the worker, where the arm is in the reaching
-    worker's way): the verdict's counts agree with the listed violating steps."""
+def _needs_robot_models() -> None:
     try:
         urdf_packages.package_dir("example-robot-data")
     except SpecError:
         pytest.skip("example-robot-data is not installed")
+
+
+def test_run_one_with_the_set_prediction(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A short real run (the UR5's first pair, with the worker, where the arm is in the reaching
+    worker's way): the verdict's counts agree with the listed violating steps."""
+    _needs_robot_models()
     monkeypatch.setattr(rb, "MAX_STEPS", 120)
     r = rb.run_one(("ur5", 0, "qps", "worker", 1, "set"))
     assert r["prediction"] == "set" and r["n_steps"] == 120
@@ -155,10 +159,7 @@ def test_run_one_with_the_set_prediction(monkeypatch: pytest.MonkeyPatch) -> Non
 def test_run_one_without_agents_with_the_set_prediction(monkeypatch: pytest.MonkeyPatch) -> None:
     """The "no agents" run keeps one far ellipsoid; the set estimators ask for its axes too
     (they used to get the whole worker's, and the run failed on a shape mismatch)."""
-    try:
-        urdf_packages.package_dir("example-robot-data")
-    except SpecError:
-        pytest.skip("example-robot-data is not installed")
+    _needs_robot_models()
     monkeypatch.setattr(rb, "MAX_STEPS", 30)
     r = rb.run_one(("panda", 0, "qp", "none", 1, "set"))
     assert r["prediction"] == "set" and r["n_steps"] == 30

@@ -228,16 +228,17 @@ def test_an_unconverged_osqp_solve_is_finished_by_clarabel(monkeypatch: pytest.M
     np.testing.assert_allclose(qp.u.value, reference, atol=1e-3)
 
 
-def test_a_stall_lasts_while_clarabel_rides_coupled_rows(monkeypatch: pytest.MonkeyPatch) -> None:
-    """After OSQP failed, Clarabel keeps solving while its solution has an active coupled row
-    (here x₁ + x₂ ≤ b; the bounds do not count); the solve after one without goes to OSQP."""
-    from planner.optimization.backend import CompiledOSQP
+def _one_row_problem(
+    monkeypatch: pytest.MonkeyPatch,
+) -> tuple[cp.Variable, cp.Parameter, cp.Parameter, CompiledOSQP, list[bool]]:
+    """min ‖x − c‖² s.t. x₁ + x₂ ≤ b, |x| ≤ 10, on a fast path whose OSQP never finishes (one
+    iteration); ``called[-1]`` turns True when a solve tries OSQP."""
     from planner.optimization.solver_settings import OSQP_SETTINGS
 
     x = cp.Variable(2)
     c, b = cp.Parameter(2), cp.Parameter()
     problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [cp.sum(x) <= b, x >= -10, x <= 10])
-    compiled = CompiledOSQP(problem, {**OSQP_SETTINGS, "max_iter": 1})  # OSQP never finishes
+    compiled = CompiledOSQP(problem, {**OSQP_SETTINGS, "max_iter": 1})
     called: list[bool] = []
     osqp_solve = compiled._osqp
 
@@ -246,6 +247,13 @@ def test_a_stall_lasts_while_clarabel_rides_coupled_rows(monkeypatch: pytest.Mon
         return osqp_solve(*args)
 
     monkeypatch.setattr(compiled, "_osqp", spy)
+    return x, c, b, compiled, called
+
+
+def test_a_stall_lasts_while_clarabel_rides_coupled_rows(monkeypatch: pytest.MonkeyPatch) -> None:
+    """After OSQP failed, Clarabel keeps solving while its solution has an active coupled row
+    (here x₁ + x₂ ≤ b; the bounds do not count); the solve after one without goes to OSQP."""
+    x, c, b, compiled, called = _one_row_problem(monkeypatch)
     # (c, b) -> projection of c onto x₁ + x₂ ≤ b, and whether OSQP is tried
     cases = [
         ((1.0, 1.0), 0.0, (0.0, 0.0), True),  # OSQP fails; Clarabel's answer rides the row
@@ -270,20 +278,7 @@ def test_after_clarabel_proves_infeasibility_the_next_solve_goes_to_clarabel(
     replans: 300 iterations, then Clarabel's proof) keeps the next solve on Clarabel, whose
     answer of the infeasible QP again costs no ADMM iterations; once a solution has no active
     coupled row, OSQP is tried again."""
-    from planner.optimization.solver_settings import OSQP_SETTINGS
-
-    x = cp.Variable(2)
-    c, b = cp.Parameter(2), cp.Parameter()
-    problem = cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [cp.sum(x) <= b, x >= -10, x <= 10])
-    compiled = CompiledOSQP(problem, {**OSQP_SETTINGS, "max_iter": 1})  # OSQP never finishes
-    called: list[bool] = []
-    osqp_solve = compiled._osqp
-
-    def spy(*args: object) -> tuple[str, np.ndarray | None]:
-        called[-1] = True
-        return osqp_solve(*args)
-
-    monkeypatch.setattr(compiled, "_osqp", spy)
+    x, c, b, compiled, called = _one_row_problem(monkeypatch)
     # (c, b) -> status, and whether OSQP is tried; x₁ + x₂ ≤ −30 contradicts x ≥ −10
     cases = [
         ((1.0, 1.0), -30.0, "infeasible", True),  # OSQP fails, Clarabel proves infeasibility
