@@ -9,6 +9,10 @@ the latter through a ``.pth`` file in the fresh environment. The fresh environme
 site-packages comes first on ``sys.path``, so its ``planner`` and ``app`` are the installed
 copies, not the checkout. About 7 s; without setuptools >= 77 the build falls back to pip's build
 isolation, which downloads it (~40 s more).
+
+Hypothesis: the profile ``HYPOTHESIS_PROFILE`` names (default ``dev``: new random examples on
+every run, to find what no one thought of); ``.ci/run`` takes ``ci``, the same examples on every
+run (``derandomize``), so that a landing is not refused for an example first drawn there.
 """
 
 from __future__ import annotations
@@ -24,6 +28,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+settings.register_profile("dev")
+settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "dev"))
 
 ROOT = Path(__file__).resolve().parent.parent
 SOURCES = ("pyproject.toml", "README.md", "planner", "app", "robots", "static_scenarios")
