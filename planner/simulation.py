@@ -55,8 +55,8 @@ class RunOptions:
     # acceleration from the last three measurements (the default with exact sensing).
     estimator: str = "ca"
     # Real time: every replan ends within T_c·Δt
-    # (planner.optimization.config.PlannerConfig.deadline_s), as in the browser demo. Off for
-    # deterministic headless runs.
+    # (planner.optimization.config.PlannerConfig.deadline_s), as a real controller must; the
+    # browser demo does not impose it (docs/cli.md). Off for deterministic headless runs.
     realtime: bool = False
     # Control steps past the horizon the soft look-ahead rows check (None: the scenario's
     # params.lookahead_steps; 0: the dissertation's horizon only).
