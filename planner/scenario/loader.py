@@ -13,7 +13,8 @@ File layout (every number finite; see the four shipped files for complete exampl
                (k_p = k_p_factor · N / k_po; further numeric keys are passed through);
                optional lookahead_steps (integer ≥ 0, default 0: the soft look-ahead rows of
                planner.optimization.decision) and jerk_limit (rad/s³, default 1500)
-    [start], [goal]   position (m), q (n), optional normal and sliding (3-D robots, unit axes)
+    [start], [goal]   position (m), q (n; optional: without it, the pose's IK solution within
+                      the joint limits), optional normal and sliding (3-D robots, unit axes)
     [noise]    optional: sigma (m, default 0) and further numeric keys
     [agents]   kind = "human": model = "ellipsoids" ([[agents.ellipsoids]] name, radii, angle or
                    rpy, center or keyframes [[t, x, ...], ...]) or model = "skeleton"
@@ -37,6 +38,7 @@ import numpy as np
 from planner.agents.prediction_set import MotionBounds
 from planner.agents.world import AgentModel
 from planner.exceptions import SpecError
+from planner.model.ik import solve_ik
 from planner.model.robot import Robot, load_robot
 from planner.scenario.agent_specs import _agent_bounds, _agents
 from planner.scenario.paths import SCENARIOS_DIR
@@ -123,7 +125,11 @@ def _pose(
     pre = f"{which}."
     reader.check_keys(table, pre, {"position", "q", "normal", "sliding"})
     pos = reader.array(table, "position", pre, shape=(m,))
-    q = reader.array(table, "q", pre, shape=(n,))
+    q = (
+        reader.array(table, "q", pre, shape=(n,))
+        if "q" in table
+        else _solved_q(reader, table, pre, robot, pos)
+    )
     outside = (q < robot.q_lower) | (q > robot.q_upper)
     if np.any(outside):
         joints = ", ".join(robot.chain.joint_names[j] for j in np.flatnonzero(outside))
@@ -155,6 +161,25 @@ def _pose(
             )
         axes.append(v)
     return pos, q, axes[0], axes[1]
+
+
+def _solved_q(reader: _Reader, table: dict, pre: str, robot: Robot, pos: np.ndarray) -> np.ndarray:
+    """A [start] / [goal] without ``q``: the pose's IK solution within the joint limits
+    (:func:`planner.model.ik.solve_ik`, seed 0, so the same file always gives the same q; the
+    one farthest from the limits), for a scenario written by hand for a newly fitted arm."""
+    axes: dict[str, np.ndarray] = {}
+    for key in ("normal", "sliding"):
+        if key in table:
+            if robot.task_dim != 3:
+                raise reader.fail(pre + key, "orientation axes are only used by 3-D robots")
+            v = reader.array(table, key, pre, shape=(robot.task_dim,))
+            axes[key] = _unit(reader, v, pre + key)
+    try:
+        return solve_ik(robot, pos, **axes).q
+    except SpecError as exc:
+        raise reader.fail(
+            pre + "q", f"not given, and no IK solution within the limits: {exc}"
+        ) from None
 
 
 def _params(reader: _Reader, data: dict, N: int) -> tuple[dict[str, float], int]:

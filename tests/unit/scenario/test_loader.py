@@ -151,6 +151,41 @@ def test_load_by_path(tmp_path):
     assert load_scenario(str(path)).path == path
 
 
+@pytest.mark.parametrize("name", ["two_link_hrc", "itri_hrc"])
+def test_a_pose_without_q_takes_its_ik_solution(tmp_path: Path, name: str) -> None:
+    """A hand-written scenario for a new arm may leave out q: the loader solves the pose's IK
+    within the joint limits (position and the stated axes reproduced), the same q each time."""
+    import re
+
+    text = (SCENARIOS_DIR / f"{name}.toml").read_text()
+    path = tmp_path / "no_q.toml"
+    path.write_text(re.sub(r"^q = \[.*\n", "", text, flags=re.M))
+    assert "\nq = " not in path.read_text()
+    scn, stored = load_scenario(path), load_scenario(name)
+    robot = scn.robot
+    m = robot.task_dim
+    for q, ref in ((scn.q_start, "start"), (scn.q_goal, "goal")):
+        assert np.all((q >= robot.q_lower) & (q <= robot.q_upper))
+        ee = robot.end_effector(q)
+        np.testing.assert_allclose(ee.pos, getattr(stored, f"{ref}_pos"), atol=1e-4)
+        if m == 3:  # the file states the axes there (the 2-D files do not: any elbow will do)
+            for k, axis in enumerate(("normal", "sliding")):
+                want = getattr(stored, f"{ref}_{axis}")
+                np.testing.assert_allclose(ee.rotation[:m, k], want, atol=1e-4)
+    np.testing.assert_array_equal(load_scenario(path).q_start, scn.q_start)
+
+
+def test_a_pose_without_q_out_of_reach_is_named(tmp_path: Path) -> None:
+    text = (SCENARIOS_DIR / "two_link_hrc.toml").read_text()
+    text = text.replace(
+        "position = [0.4, 0.3]\nq = [0.348482992377, 0.742564503466]", "position = [3.0, 0.0]"
+    )
+    path = tmp_path / "far.toml"
+    path.write_text(text)
+    with pytest.raises(SpecError, match=r"far.toml: start.q: not given, and no IK solution"):
+        load_scenario(path)
+
+
 def test_unknown_scenario_names_the_known_ones():
     with pytest.raises(SpecError, match=r"unknown scenario 'nope'.*two_link_hrc"):
         load_scenario("nope")
