@@ -167,15 +167,15 @@ def _solved_q(reader: _Reader, table: dict, pre: str, robot: Robot, pos: np.ndar
     """A [start] / [goal] without ``q``: the pose's IK solution within the joint limits
     (:func:`planner.model.ik.solve_ik`, seed 0, so the same file always gives the same q; the
     one farthest from the limits), for a scenario written by hand for a newly fitted arm."""
-    axes: dict[str, np.ndarray] = {}
-    for key in ("normal", "sliding"):
+    axes: dict[str, np.ndarray | None] = {"normal": None, "sliding": None}
+    for key in axes:
         if key in table:
             if robot.task_dim != 3:
                 raise reader.fail(pre + key, "orientation axes are only used by 3-D robots")
             v = reader.array(table, key, pre, shape=(robot.task_dim,))
             axes[key] = _unit(reader, v, pre + key)
     try:
-        return solve_ik(robot, pos, **axes).q
+        return solve_ik(robot, pos, normal=axes["normal"], sliding=axes["sliding"]).q
     except SpecError as exc:
         raise reader.fail(
             pre + "q", f"not given, and no IK solution within the limits: {exc}"
