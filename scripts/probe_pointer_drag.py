@@ -54,6 +54,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from tests import browser_scene  # noqa: E402
 from tests.browser_scene import (  # noqa: E402
     ARGS,
     CHROMIUM,
@@ -314,52 +315,20 @@ def _notes(markdown: str) -> list[str]:
 
 
 def press(page: Any, locator: Any) -> None:
-    """A real mouse click at the element's centre (Playwright's click waits for animation
-    frames a software-rendered page draws about once a second)."""
-    locator.wait_for(state="visible", timeout=TIMEOUT_MS)
-    box = locator.bounding_box(timeout=TIMEOUT_MS)
-    assert box is not None
-    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    browser_scene.press(page, locator, TIMEOUT_MS)
 
 
 def click_until(page: Any, locator: Any, done: Callable[[], Any], what: str) -> None:
-    for k in range(4):
-        if done():
-            return
-        try:
-            press(page, locator)
-            wait(done, 60.0, what)
-            return
-        except Exception:
-            if k == 3:
-                raise
+    browser_scene.click_until(page, locator, done, what, timeout=60.0, timeout_ms=TIMEOUT_MS)
 
 
 def choose(page: Any, label: str, option: str, done: Callable[[], Any]) -> None:
     """Pick ``option`` of the dropdown ``label`` as a visitor does (mouse), until ``done()``."""
-    field_ = page.get_by_label(label, exact=True)
-    for k in range(4):
-        try:
-            page_frames(page)  # returns once the page's main thread answers
-            press(page, field_)
-            press(page, page.get_by_role("option", name=option, exact=True))
-            wait(lambda: done() or field_.input_value() == option, 60.0, f"{option} in the page")
-            break
-        except Exception:
-            page.keyboard.press("Escape")
-            if k == 3:
-                raise
-    wait(done, 300.0, f"the server's {label} = {option}")
+    browser_scene.choose(page, label, option, done, timeout=60.0, timeout_ms=TIMEOUT_MS)
 
 
 def close_notifications(page: Any) -> None:
-    buttons = page.locator(".mantine-Notification-closeButton")
-    for _ in range(3):
-        if not buttons.count():
-            return
-        with contextlib.suppress(Exception):
-            press(page, buttons.first)
-            wait(lambda: not buttons.count(), 30, "the notification to close")
+    browser_scene.close_notifications(page, timeout=30.0, timeout_ms=TIMEOUT_MS)
 
 
 def screenshot(page: Any, path: Path, shots: list[str]) -> None:

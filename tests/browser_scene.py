@@ -16,6 +16,7 @@ Also used by ``scripts/screenshots.py`` and ``scripts/observe.py``.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
 from typing import Any
@@ -110,6 +111,88 @@ def page_frames(page: Any) -> int:
     """Animation frames the page has run since :func:`find_viewer` (viser handles its queued
     messages and applies node poses once a frame)."""
     return int(page.evaluate("() => window.__ellipsafeFrames || 0"))
+
+
+# -- a visitor's mouse ----------------------------------------------------------------------
+
+#: a Playwright action's timeout: a loaded 2-core machine renders slowly
+PAGE_TIMEOUT_MS = 25_000
+
+
+def press(page: Any, locator: Any, timeout_ms: int = PAGE_TIMEOUT_MS) -> None:
+    """A real mouse click at the element's centre. Playwright's own click first waits for the
+    element to be stable over animation frames, which a software-rendered page on a loaded
+    machine draws about once a second: it took 39 s at load 10 (and timed out at 25 s)."""
+    locator.wait_for(state="visible", timeout=timeout_ms)
+    box = locator.bounding_box(timeout=timeout_ms)
+    assert box is not None
+    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+
+
+def click_until(
+    page: Any,
+    locator: Any,
+    done: Callable[[], Any],
+    what: str,
+    tries: int = 4,
+    timeout: float = 15.0,
+    timeout_ms: int = PAGE_TIMEOUT_MS,
+) -> None:
+    """Click until ``done()`` holds (the click of a busy page is repeated if it was dropped)."""
+    for k in range(tries):
+        if done():
+            return
+        try:
+            press(page, locator, timeout_ms)
+            wait(done, timeout, what)
+            return
+        except Exception:
+            if k == tries - 1:
+                raise
+
+
+def choose(
+    page: Any,
+    label: str,
+    option: str,
+    done: Callable[[], Any],
+    tries: int = 4,
+    timeout: float = 15.0,
+    timeout_ms: int = PAGE_TIMEOUT_MS,
+) -> None:
+    """Pick ``option`` of the dropdown ``label`` until ``done()`` holds.
+
+    A pick is repeated only when the page did not take it (its field does not show the option);
+    once it shows it, the server's callback is waited for (a scenario load beside two CPU hogs
+    took longer than the 15 s after which the pick used to be repeated). Each try starts when the
+    page runs again (a page busy drawing two arms' meshes let a 25 s bounding-box read time out).
+    """
+    field = page.get_by_label(label, exact=True)
+    for k in range(tries):
+        try:
+            page_frames(page)  # returns once the page's main thread answers (no timeout)
+            press(page, field, timeout_ms)
+            press(page, page.get_by_role("option", name=option, exact=True), timeout_ms)
+            wait(lambda: done() or field.input_value() == option, timeout, f"{option} in the page")
+            break
+        except Exception:
+            page.keyboard.press("Escape")
+            if k == tries - 1:
+                raise
+    wait(done, 300.0, f"the server's {label} = {option}")  # a hang guard, not a pace
+
+
+def close_notifications(
+    page: Any, timeout: float = 10.0, timeout_ms: int = PAGE_TIMEOUT_MS
+) -> None:
+    """Close viser's toasts (the software-WebGL warning) before a picture."""
+    buttons = page.locator(".mantine-Notification-closeButton")
+    for _ in range(3):
+        if not buttons.count():
+            return
+        with contextlib.suppress(Exception):  # it went by itself
+            press(page, buttons.first, timeout_ms)
+            wait(lambda: not buttons.count(), timeout, "the notification to close")
 
 
 def wait_drawn(

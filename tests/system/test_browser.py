@@ -38,10 +38,13 @@ import pytest
 from tests.browser_scene import (
     ARGS,
     CHROMIUM,
+    PAGE_TIMEOUT_MS,
+    choose,
+    click_until,
+    close_notifications,
     drawn_poses,
     find_viewer,
     hierholzer_walk,
-    page_frames,
     scene_errors,
     top_level_nodes,
     wait,
@@ -49,7 +52,6 @@ from tests.browser_scene import (
 )
 
 DOCS = Path(__file__).resolve().parents[2] / "docs"
-TIMEOUT_MS = 25_000  # a loaded 2-core machine renders slowly
 CONNECT_MS = 180_000  # a first load and replay beside another open page: 90 s was short at load 29
 
 pytestmark = pytest.mark.browser
@@ -79,7 +81,7 @@ def browser() -> Iterator[Any]:
     except ImportError:
         _require(False, "playwright is not installed")
         raise
-    expect.set_options(timeout=TIMEOUT_MS)
+    expect.set_options(timeout=PAGE_TIMEOUT_MS)
     with sync_playwright() as pw:
         b = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS, timeout=30_000)
         try:
@@ -108,24 +110,13 @@ def _open(browser: Any, app: Any, width: int = 1400, height: int = 900) -> Any:
 
     page = browser.new_page(viewport={"width": width, "height": height})
     _PAGES.append(page)
-    page.set_default_timeout(TIMEOUT_MS)
+    page.set_default_timeout(PAGE_TIMEOUT_MS)
     page.goto(app.url)
     expect(page.get_by_text("Connected", exact=True)).to_be_visible(timeout=CONNECT_MS)
     expect(page.get_by_text("Connecting...")).to_have_count(0, timeout=CONNECT_MS)
     find_viewer(page, CONNECT_MS / 1e3)
     wait(lambda: app.scene.root in top_level_nodes(page), 60, "the scenario's nodes in the page")
     return page
-
-
-def _close_notifications(page: Any) -> None:
-    """Close viser's toasts (the software-WebGL warning) before a picture."""
-    buttons = page.locator(".mantine-Notification-closeButton")
-    for _ in range(3):
-        if not buttons.count():
-            return
-        with contextlib.suppress(Exception):  # it went by itself
-            _press(page, buttons.first)
-            wait(lambda: not buttons.count(), 10, "the notification to close")
 
 
 def _screenshot(page: Any, path: Path, tries: int = 3) -> None:
@@ -137,53 +128,6 @@ def _screenshot(page: Any, path: Path, tries: int = 3) -> None:
         except Exception:
             if k == tries - 1:
                 raise
-
-
-def _press(page: Any, locator: Any) -> None:
-    """A real mouse click at the element's centre. Playwright's own click first waits for the
-    element to be stable over animation frames, which a software-rendered page on a loaded
-    machine draws about once a second: it took 39 s at load 10 (and timed out at 25 s)."""
-    locator.wait_for(state="visible", timeout=TIMEOUT_MS)
-    box = locator.bounding_box(timeout=TIMEOUT_MS)
-    assert box is not None
-    page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-
-
-def _click(page: Any, locator: Any, done: Callable[[], Any], what: str, tries: int = 4) -> None:
-    """Click until ``done()`` holds (the click of a busy page is repeated if it was dropped)."""
-    for k in range(tries):
-        if done():
-            return
-        try:
-            _press(page, locator)
-            wait(done, 15.0, what)
-            return
-        except Exception:
-            if k == tries - 1:
-                raise
-
-
-def _choose(page: Any, label: str, option: str, done: Callable[[], Any], tries: int = 4) -> None:
-    """Pick ``option`` of the dropdown ``label`` until ``done()`` holds.
-
-    A pick is repeated only when the page did not take it (its field does not show the option);
-    once it shows it, the server's callback is waited for (a scenario load beside two CPU hogs
-    took longer than the 15 s after which the pick used to be repeated). Each try starts when the
-    page runs again (a page busy drawing two arms' meshes let a 25 s bounding-box read time out).
-    """
-    field = page.get_by_label(label, exact=True)
-    for k in range(tries):
-        try:
-            page_frames(page)  # returns once the page's main thread answers (no timeout)
-            _press(page, field)
-            _press(page, page.get_by_role("option", name=option, exact=True))
-            wait(lambda: done() or field.input_value() == option, 15.0, f"{option} in the page")
-            break
-        except Exception:
-            page.keyboard.press("Escape")
-            if k == tries - 1:
-                raise
-    wait(done, 300.0, f"the server's {label} = {option}")  # a hang guard, not a pace
 
 
 def _settled(app: Any, cond: Callable[[], Any]) -> Callable[[], Any]:
@@ -228,14 +172,14 @@ def test_demo_in_a_real_browser(browser: Any, demo: Any, tmp_path: Path) -> None
 
     # a click on the candidate control changes the planner on the server
     assert app.sim.config.safety.candidate == 1
-    _choose(page, "SI candidate", "2 (3.16)", _settled(app, lambda: app.sim.options.candidate == 2))
+    choose(page, "SI candidate", "2 (3.16)", _settled(app, lambda: app.sim.options.candidate == 2))
     assert app.sim.config.safety.candidate == 2
 
     # the Sensor folder's dropdown switches the noise handling on the server
     assert app.sim.mode is None
-    _choose(page, "Noise", "kf: Kalman filter (6.1)", _settled(app, lambda: app.sim.mode == "kf"))
+    choose(page, "Noise", "kf: Kalman filter (6.1)", _settled(app, lambda: app.sim.mode == "kf"))
     assert app.sim.sensor is not None and app.sim.sensor.sigma == 0.005
-    _choose(page, "Noise", "off (exact sensing)", _settled(app, lambda: app.sim.mode is None))
+    choose(page, "Noise", "off (exact sensing)", _settled(app, lambda: app.sim.mode is None))
     assert app.sim.sensor is None
 
     # a second browser connecting mid-run sees the shared state
@@ -246,7 +190,7 @@ def test_demo_in_a_real_browser(browser: Any, demo: Any, tmp_path: Path) -> None
     # "Play" clicked in the page starts the shared run (paced to real time); a picture of it
     # paused at t ≈ 1.1 s (the left hand reaching out, the robot on its way)
     assert app.sim.t == 0.0
-    _click(
+    click_until(
         page,
         page.get_by_role("button", name="Play", exact=True),
         _settled(app, lambda: app.playing),
@@ -255,7 +199,7 @@ def test_demo_in_a_real_browser(browser: Any, demo: Any, tmp_path: Path) -> None
     wait(lambda: app.sim.t >= 1.1, 60, "1.1 s of simulated time")
     app.pause()
     wait_drawn(page, lambda: not scene_errors(page, app), "the paused frame drawn")
-    _close_notifications(page)
+    close_notifications(page)
     page.mouse.move(700, 880)  # no hover highlights in the picture
     shot = _picture(tmp_path, "screenshot.png")
     _screenshot(page, shot)
@@ -283,7 +227,7 @@ def test_every_scenario_switch_draws_the_simulation(browser: Any, demo: Any) -> 
     walk = [*walk, *others, walk[-1]] if others else walk
     pairs = set()
     for prev, name in itertools.pairwise(walk):
-        _choose(page, "Scenario", name, _settled(app, lambda n=name: app.scenario.name == n))
+        choose(page, "Scenario", name, _settled(app, lambda n=name: app.scenario.name == n))
         app.advance(30)  # the robot and the agents away from their start poses
         assert app.sim.log.steps[-1].q.any()
         errors: list[str] = []
@@ -367,7 +311,7 @@ def test_the_page_explains_itself_and_fits_a_narrow_window(
     narrow = _open(browser, app, width=800)
     wait(lambda: _canvas_width(narrow) >= 350, 60, "the plot panel minimised at 800 px")
     assert wide_canvas <= 1400 - 600  # both panels docked in the wide page
-    _close_notifications(narrow)
+    close_notifications(narrow)
     narrow.mouse.move(400, 880)
     shot = _picture(tmp_path, "screenshot_800.png")
     _screenshot(narrow, shot)
