@@ -66,8 +66,10 @@ class LinearizedQP(SafetyRows):
         return max(1, min(self.config.N, self.config.hard_steps))
 
     def _build_soft(self, cap_d: int, cap_m: int) -> QPProblem:
-        """The soft-constrained twin of the QP (the evasive fallback), compiled up front: its
-        canonicalisation (30–40 ms) would otherwise land inside the first replan that needs it."""
+        """The soft-constrained twin of the QP (the evasive fallback), compiled up front at
+        construction: its canonicalisation (30–40 ms on the shipped horizons) would otherwise
+        land inside the first replan that needs it. After the QPS block grew, the fallback
+        builds it on demand instead (``Fallback._evade``)."""
         r, c = self.robot, self.config
         soft = QPProblem(
             n=r.n, m=r.task_dim, N=c.N, dt=c.dt, capacity=cap_d + cap_m, weights=c.weights,

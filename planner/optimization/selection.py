@@ -47,7 +47,10 @@ class QPSSelection(LinearizedQP):
                     cap[i] = min(P, 2 * cap[i])
             self._capacity = (cap[0], cap[1])
             self.qp = self._build(*self._capacity)
-            self._soft = self._build_soft(*self._capacity)
+            # the soft twin is only solved by the evasive fallback, which builds it at the new
+            # capacity when it needs it (Fallback._evade): a rebuild here would canonicalise a
+            # second problem inside this replan for a fallback that rarely comes
+            self._soft = None
             self.rebuilds += 1
         # only the selected rows: (4.20) with the back-off, normalised (as for the full QP)
         g_sel = grad[ks, rs]

@@ -561,3 +561,34 @@ def test_qps_gives_every_row_it_selects_its_gradient(monkeypatch: pytest.MonkeyP
     for _ in range(120):
         sim.step()
     assert sum(checked) > 0
+
+
+def test_a_grown_qps_block_builds_its_soft_twin_only_when_the_fallback_needs_it() -> None:
+    """A selection that outgrows the QPS block rebuilds the QP at once, and the evasive
+    fallback's soft twin on its first use, at the new capacity: the same QP as the twin an
+    eager rebuild would have made (same solution)."""
+    sim = _sim("itri_hrc", "qps")
+    sim.step()
+    dm: DecisionMaker = sim.decision
+    cap = dm._capacity
+    P, N = dm.n_pairs, dm.config.N
+    z0 = np.asarray(sim.z, dtype=float)
+    z_lin = dm.linearization_point(z0)
+    pred = sim.prediction
+    assert pred is not None
+    c, grad, bound, _ = dm._safety_rows(z_lin, pred)
+    dm._selected = [np.arange(2 * P) for _ in range(N)]  # every row: more than the block holds
+    dm._fill_safety(c, grad, bound, z_lin)
+    assert dm.rebuilds == 1 and dm._capacity != cap and dm._soft is None
+    dm._objective_params(z0, z_lin)
+    dm.qp.params["z0"].save_value(z0)
+    dm.qp.params["u_prev"].save_value(np.zeros(dm.robot.n))
+    dm.qp.params["z_lo"].save_value(np.broadcast_to(dm.z_lo, (N, dm.z_lo.size)).copy())
+    dm.qp.params["z_hi"].save_value(np.broadcast_to(dm.z_hi, (N, dm.z_hi.size)).copy())
+    lazy = dm._evade(z0, pred)
+    assert dm._soft is not None
+    assert (dm._soft.capacity, dm._soft.q_only) == (dm.qp.capacity, dm.qp.q_only)
+    dm._soft = dm._build_soft(*dm._capacity)  # what the eager rebuild made
+    eager = dm._evade(z0, pred)
+    assert lazy is not None and eager is not None
+    np.testing.assert_array_equal(lazy[1], eager[1])
