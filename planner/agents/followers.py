@@ -54,13 +54,21 @@ class MotionLimiter:
         self.outrun_distance = self.max_speed**2 / (2 * self.max_acceleration) + OUTRUN_MARGIN
         self.reset(position)
 
-    def reset(self, position: np.ndarray) -> None:
-        """Put the follower at ``position``, at rest."""
+    def reset(self, position: np.ndarray, velocity: np.ndarray | None = None) -> None:
+        """Put the follower at ``position``, at rest or moving at ``velocity`` (its speed capped
+        at max_speed): a point grabbed while it moves keeps moving and slows down within the
+        bounds instead of stopping dead."""
         p = np.array(position, dtype=float)
         if not np.all(np.isfinite(p)):
             raise EllipsafeError("motion limiter: the position must be finite")
+        v = np.zeros_like(p) if velocity is None else np.array(velocity, dtype=float)
+        if v.shape != p.shape or not np.all(np.isfinite(v)):
+            raise EllipsafeError(f"motion limiter: the velocity must be {p.shape} finite numbers")
+        speed = float(np.linalg.norm(v))
+        if speed > self.max_speed:
+            v *= self.max_speed / speed
         self.position = p
-        self.velocity = np.zeros_like(p)
+        self.velocity = v
         self.distance = 0.0  # to the target after the last step
 
     @property
@@ -136,18 +144,27 @@ def _rotation_matrix(w: np.ndarray) -> np.ndarray:
 class PoseFollower:
     """A dragged group's pose following the pointer's pose within a person's motion bounds.
 
-    The position follows with a :class:`MotionLimiter` at (``max_speed``, ``max_acceleration``);
+    The position follows with a :class:`MotionLimiter` at (``max_speed``, ``max_acceleration``),
+    starting at ``velocity`` (the group's, when it is grabbed mid-motion; default at rest);
     the rotation (relative to the grab) follows as a rotation vector with the bounds divided by
     the group's ``reach`` ρ (its farthest surface point from the pivot), so turning alone moves
     no point of the group faster than ``max_speed`` (a turn during a move adds at most that).
     """
 
     def __init__(
-        self, max_speed: float, max_acceleration: float, dt: float, pose: Pose, reach: float
+        self,
+        max_speed: float,
+        max_acceleration: float,
+        dt: float,
+        pose: Pose,
+        reach: float,
+        velocity: np.ndarray | None = None,
     ) -> None:
         rho = max(float(reach), 0.05)
         self.base = pose.rotation.copy()
         self.translation = MotionLimiter(max_speed, max_acceleration, dt, pose.position)
+        if velocity is not None:  # grabbed while moving: the translation starts at its velocity
+            self.translation.reset(pose.position, velocity)
         zero = _rotation_vector(np.eye(len(pose.position)))
         self.turn = MotionLimiter(max_speed / rho, max_acceleration / rho, dt, zero)
 

@@ -127,6 +127,17 @@ class GroupFollowing:
         s, c = ref
         return (centers - c) / ((step - s) * self.dt)
 
+    def _group_velocity(self, idx: np.ndarray) -> np.ndarray | None:
+        """Mean velocity of the agents ``idx`` over the last two recorded steps (None before
+        two were recorded): what a group grabbed mid-motion keeps moving at (its follower
+        slows it within the bounds; stopped at once it read as v/Δt of acceleration)."""
+        if len(self._history) < 2:
+            return None
+        (s0, c0), (s1, c1) = self._history[-2], self._history[-1]
+        if s1 <= s0:
+            return None
+        return np.mean(c1[idx] - c0[idx], axis=0) / ((s1 - s0) * self.dt)
+
     def _record(self, step: int, centers: np.ndarray, matrices: np.ndarray) -> None:
         if self._last_step is not None and step < self._last_step:
             self._history.clear()  # the simulation went back (reset without ours): start afresh

@@ -173,7 +173,9 @@ class InteractiveAgents(GroupFollowing, MasterFollowing):
             reach = np.linalg.norm(centers0 - pose.position, axis=-1) + np.max(
                 np.asarray(self.inner.radii, dtype=float)[idx], axis=-1
             )
-            hold.follower = PoseFollower(*bounds, self.dt, pose, float(np.max(reach)))
+            hold.follower = PoseFollower(
+                *bounds, self.dt, pose, float(np.max(reach)), self._group_velocity(idx)
+            )
             hold.step = self._last_step
         self._holds[name] = hold
         self._returning = False

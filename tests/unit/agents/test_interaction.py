@@ -311,3 +311,22 @@ def test_a_turned_group_turns_within_the_bounds() -> None:
     )
     turned = (before - anchor.position) @ rotation_2d(np.pi / 2).T + anchor.position
     np.testing.assert_allclose(centers[-1], turned, atol=1e-9)
+
+
+def test_a_group_grabbed_mid_motion_slows_down_within_the_bounds() -> None:
+    """The hand is grabbed halfway through its reach (about 0.3 m/s) and the pointer held
+    still: the hand keeps its velocity and brakes at the acceleration bound back onto the
+    pointer (before, it stopped dead in one step: about 30 m/s² against the bound of 4)."""
+    v_max, a_max = 0.5, 4.0
+    agents = InteractiveAgents(_worker(), DT, motion_bounds={"hand": (v_max, a_max)})
+    centers = [agents.snapshot(k).centers[0].copy() for k in range(51)]
+    speed = np.linalg.norm(centers[-1] - centers[-2]) / DT
+    assert speed > 0.2
+    anchor = agents.anchors()["hand"]
+    agents.grab("hand", anchor.position, anchor.rotation)
+    centers += [agents.snapshot(k).centers[0].copy() for k in range(51, 200)]
+    path = np.array(centers)
+    _bounds_held(path[40:], DT, v_max, a_max)
+    overshoot = anchor.position[0] - path[51:, 0].min()  # the reach goes along −x
+    np.testing.assert_allclose(overshoot, speed**2 / (2 * a_max), rtol=0.2)
+    np.testing.assert_allclose(path[-1], anchor.position, atol=1e-9)
