@@ -12,6 +12,7 @@ exact sensing comes from :mod:`planner.estimation`, the response to a stall from
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -126,11 +127,13 @@ def emergency_plan(
     )
 
 
-def replan_entry(step: int, result: ReplanResult) -> dict[str, Any]:
-    """The entry of ``RunLog.replans`` of the replan at control step ``step``."""
+def replan_entry(step: int, result: ReplanResult, predict_s: float = 0.0) -> dict[str, Any]:
+    """The entry of ``RunLog.replans`` of the replan at control step ``step``; ``predict_s`` is
+    the time of the measurement and prediction before it (not in ``result.time_s``)."""
     return {
         "step": step,
         "time_s": result.time_s,
+        "predict_s": predict_s,
         "linearize_s": result.linearize_s,
         "solve_s": result.solve_s,
         "n_safety_constraints": result.n_safety_constraints,
@@ -268,13 +271,15 @@ class Simulation(StallResponse):
         return self.estimator.predict(AgentMeasurement(centers, snapshot.matrices, rotations), N)
 
     def _replan(self, snapshot: Any) -> None:
+        t0 = time.perf_counter()
         self.prediction = self._measure_and_predict(snapshot)
+        predict_s = time.perf_counter() - t0
         try:
             result = self.decision.replan(self.z, self.u_prev, self.prediction)
         except Exception as exc:  # the loop never dies: brake and record why
             result = emergency_plan(self.z, self.robot, self.config, exc)
         self.plan, self.plan_offset = result, 0
-        self.log.replans.append(replan_entry(self.step_index, result))
+        self.log.replans.append(replan_entry(self.step_index, result, predict_s))
 
     def true_safety(self, z: np.ndarray, snapshot: Any) -> tuple[float, float, float]:
         """SI with its k_dsi·DSI and k_msi·MSI terms of the worst pair, on ground truth."""

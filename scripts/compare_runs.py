@@ -38,7 +38,7 @@ CANDIDATES = (1, 2)
 PREDICTIONS = ("point", "set")
 #: wall-clock fields of log.json (replans[r] and summary): the only ones not compared
 TIMING = frozenset(
-    {"time_s", "linearize_s", "solve_s", "replan_time_median_s", "replan_time_p99_s"}
+    {"time_s", "predict_s", "linearize_s", "solve_s", "replan_time_median_s", "replan_time_p99_s"}
 )
 #: the bench's columns that do not depend on the clock
 BENCH_COLUMNS = (
@@ -124,8 +124,8 @@ def _flat_numbers(x: Any) -> np.ndarray | None:
 def diff(a: Any, b: Any, path: str, out: list[str], counted: list[int]) -> None:
     """Append to ``out`` every place where a and b differ (timing fields skipped)."""
     if isinstance(a, dict) and isinstance(b, dict):
-        if a.keys() != b.keys():
-            out.append(f"{path}: keys {sorted(a.keys() ^ b.keys())}")
+        if (a.keys() ^ b.keys()) - TIMING:  # a timing field new on one side is no difference
+            out.append(f"{path}: keys {sorted((a.keys() ^ b.keys()) - TIMING)}")
         for k in a.keys() & b.keys():
             if k not in TIMING:
                 diff(a[k], b[k], f"{path}.{k}", out, counted)

@@ -11,7 +11,8 @@ first replan, CVXPY's canonicalisation and OSQP's setup, is left out of the stat
   160 ellipsoids) generated from ``--seed`` (:func:`sphere_agents`; the spheres of a smaller
   count are the first ones of a larger count).
 
-Per run: mean and p99 replan time, mean linearisation and bare-solver time, OSQP iterations
+Per run: mean and p99 replan time, mean linearisation and bare-solver time, the mean time of
+the agents' prediction before each replan (not part of the replan time), OSQP iterations
 and Clarabel backup solves per replan, verification passes, the size of the QP (variables, rows
 and non-zeros of OSQP's A), the time to build the planner (two CVXPY problems, the QP and its
 soft twin, each canonicalised), the peak memory that build and the first replan add (a second
@@ -77,6 +78,7 @@ class ScalingCase:
     p99_ms: float
     cpu_ms: float  # mean CPU time (this process) of a control step with a replan
     linearize_ms: float
+    predict_ms: float  # the agents' measurement and prediction before each replan (not in mean)
     solver_ms: float
     osqp_iters: float
     clarabel_solves: int
@@ -229,6 +231,7 @@ def run_scaling_case(
     timed = slice(1, None) if len(replans) > 1 else slice(None)
     times = 1e3 * np.array([r["time_s"] for r in replans[timed]])
     lin = 1e3 * np.array([r["linearize_s"] for r in replans[timed]])
+    predict = 1e3 * np.array([r["predict_s"] for r in replans[timed]])
     decision = sim.decision
     assert isinstance(decision, DecisionMaker)  # the scaling bench runs QP and QPS only
     compiled = decision.qp._compiled
@@ -255,6 +258,7 @@ def run_scaling_case(
         p99_ms=float(np.percentile(times, 99)) if times.size else math.nan,
         cpu_ms=1e3 * float(np.mean(cpu_s[timed])) if cpu_s else math.nan,
         linearize_ms=float(lin.mean()) if lin.size else math.nan,
+        predict_ms=float(predict.mean()) if predict.size else math.nan,
         solver_ms=1e3 * float(np.mean(solver_s[timed])) if solver_s else math.nan,
         osqp_iters=float(np.mean(iters[timed])) if iters else math.nan,
         clarabel_solves=int(timer.backups),

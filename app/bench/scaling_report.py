@@ -58,8 +58,8 @@ def _fmt(x: float | None, digits: int = 2) -> str:
 HEADER = (
     "series", "form.", "N", "ellipsoids", "safety rows (max)", "OSQP vars / rows / nnz A",
     "build ms", "build peak MB", "RSS MB", "first ms", "mean ms", "×base", "p99 ms",
-    "p99 / T_c·Δt", "CPU ms", "linearize ms", "solver ms", "OSQP iters", "Clarabel solves",
-    "passes", "steps", "fallbacks", "max SI", "steps over S_a: silent / agent",
+    "p99 / T_c·Δt", "CPU ms", "linearize ms", "predict ms", "solver ms", "OSQP iters",
+    "Clarabel solves", "passes", "steps", "fallbacks", "max SI", "steps over S_a: silent / agent",
 )  # fmt: skip
 
 
@@ -77,7 +77,7 @@ def table_rows(report: ScalingReport) -> list[list[str]]:
                         _fmt(c.build_ms, 0), _fmt(c.build_peak_mb, 1), _fmt(c.rss_mb, 0),
                         _fmt(c.first_ms, 1), _fmt(c.mean_ms), _fmt(c.mean_ms / base),
                         _fmt(c.p99_ms), _fmt(c.p99_ms / c.budget_ms), _fmt(c.cpu_ms),
-                        _fmt(c.linearize_ms),
+                        _fmt(c.linearize_ms), _fmt(c.predict_ms),
                         _fmt(c.solver_ms), _fmt(c.osqp_iters, 0), str(c.clarabel_solves),
                         _fmt(c.passes), f"{c.n_steps}" + (" (goal)" if c.reached_goal else ""),
                         str(c.fallbacks), _fmt(c.max_si, 3),
@@ -99,7 +99,8 @@ def render_markdown(report: ScalingReport, plot: Path | None = None) -> str:
         f"seed {cfg.seed}; whole bench {report.wall_s:.0f} s. Statistics leave out the first "
         "replan (its time is *first ms*); *×base* = mean over the series' first row; *CPU ms* = "
         "this process's CPU time per replan step (less sensitive than wall time to a loaded "
-        "machine).",
+        "machine); *predict ms* = the agents' measurement and prediction before each replan, "
+        "not part of the replan's mean and p99.",
         "",
         "| " + " | ".join(HEADER) + " |",
         "| " + " | ".join("---" for _ in HEADER) + " |",

@@ -135,7 +135,8 @@ class LivePlots:
             self._dirty = True
 
     def append_replan(self, t: float, time_s: float) -> None:
-        """One replan at time t that took ``time_s`` of wall-clock time."""
+        """One replan at time t that took ``time_s`` of wall-clock time (the agents' prediction
+        and the replan: the controller's cycle, against its budget T_c·Δt)."""
         with self._lock:
             self._replans.append((t, 1e3 * time_s))
             self._dirty = True

@@ -6,7 +6,8 @@ Threads:
   Δt / speed of wall-clock time, a replan every T_c steps (inside
   :meth:`~planner.simulation.Simulation.step`). It keeps its clock: a late step is run at once
   and the schedule is not shifted (only a backlog beyond ``MAX_LAG`` is dropped), and a replan
-  longer than its budget T_c·Δt is counted as an overrun;
+  (with the agents' prediction before it) longer than its budget T_c·Δt is counted as an
+  overrun;
 * the **drawing loop** moves the scene about 30 times a second and sends the plots and the status
   about 10 times a second, each batch inside ``server.atomic()``; nodes are created once per
   scenario and only their properties change;

@@ -106,7 +106,9 @@ class DemoStepping(DemoState):
 
     def _on_replan(self, entry: dict[str, Any], t: float) -> None:
         self.replans_seen += 1
-        if entry["time_s"] > self.scenario.Tc * self.scenario.dt:
+        # the controller's cycle: the agents' measurement and prediction, then the replan
+        cycle_s = entry["time_s"] + entry.get("predict_s", 0.0)
+        if cycle_s > self.scenario.Tc * self.scenario.dt:
             self.overruns += 1
         if entry["fallback"] is not None:
             self.fallbacks += 1
@@ -115,7 +117,7 @@ class DemoStepping(DemoState):
         if status.startswith("error"):
             self.errors += 1
             self.report(f"planner at t = {t:.2f} s: {status}", error=True)
-        self.plots.append_replan(t, entry["time_s"])
+        self.plots.append_replan(t, cycle_s)
 
     def advance(self, steps: int) -> None:
         """Run ``steps`` control steps now, unpaced (tests, the Step button)."""

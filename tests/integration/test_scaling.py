@@ -42,7 +42,7 @@ def test_every_case_ran_with_its_size(report: scaling.ScalingReport) -> None:
         assert c.fallbacks == 0 and c.errors == 0
         assert 0 < c.max_si < c.S_a
         assert c.silent_steps == c.agent_caused_steps == 0
-        assert c.mean_ms > 0 and c.p99_ms >= c.mean_ms and c.build_ms > 0
+        assert c.mean_ms > 0 and c.p99_ms >= c.mean_ms and c.build_ms > 0 and c.predict_ms > 0
         assert c.osqp_iters >= 1 and c.passes >= 1
         assert c.build_peak_mb is None or c.build_peak_mb >= 0
     horizon_qp = [c for c in report.cases if c.series == "horizon" and c.formulation == "qp"]

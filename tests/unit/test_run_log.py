@@ -53,3 +53,35 @@ def test_a_creep_window_remembers_the_largest_si() -> None:
     assert mon.max_si == pytest.approx(0.8)
     mon.restart(CREEP_STEPS, float(dist[-1]), 1.0)
     assert not mon.recent and mon.max_si == 0.0
+
+
+def test_a_replan_logs_its_prediction_time_beside_its_own(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``predict_s`` is the agents' measurement and prediction before a replan (here made to
+    take at least 50 ms); ``time_s`` is the replan's own time, as the decision maker measured
+    it (the bench's replan times)."""
+    import time
+
+    from planner import RunOptions, Simulation, load_scenario
+
+    sim = Simulation(load_scenario("two_link_hrc"), RunOptions(formulation="qps"))
+    real = sim._measure_and_predict
+
+    def slow(snapshot):  # type: ignore[no-untyped-def]
+        time.sleep(0.05)
+        return real(snapshot)
+
+    measured: list[float] = []
+    replan = sim.decision.replan
+
+    def timed(*args, **kwargs):  # type: ignore[no-untyped-def]
+        result = replan(*args, **kwargs)
+        measured.append(result.time_s)
+        return result
+
+    monkeypatch.setattr(sim, "_measure_and_predict", slow)
+    monkeypatch.setattr(sim.decision, "replan", timed)
+    for _ in range(2 * sim.config.Tc):
+        sim.step()
+    assert len(sim.log.replans) == 2
+    assert [r["time_s"] for r in sim.log.replans] == measured
+    assert all(r["predict_s"] >= 0.05 for r in sim.log.replans)
