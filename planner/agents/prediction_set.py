@@ -36,6 +36,9 @@ from planner.agents.estimators import AgentPrediction, PredictionSet, velocity_e
 PERSON_MAX_SPEED = 2.0  # m/s
 PERSON_MAX_ACCELERATION = 2.5  # m/s²
 SPD_FLOOR = 1e-15  # relative floor of the eigenvalues in spd_inverse (double precision)
+# spd_inverse's closed form (adjugate over determinant) for a 2×2 or 3×3 matrix whose condition
+# number, bounded by tr^m / det, is at most this: relative error about 1e8 × 2.2e-16 ≈ 2e-8
+ADJUGATE_CONDITION = 1e8
 
 
 @dataclass(frozen=True)
@@ -67,13 +70,57 @@ def velocity_error_bound(a_max: np.ndarray, h: float) -> np.ndarray:
     return 0.5 * np.asarray(a_max, dtype=float) * h
 
 
-def spd_inverse(M: np.ndarray) -> np.ndarray:
-    """Inverse of symmetric positive definite matrices (..., m, m) through their eigenvalues,
-    floored at SPD_FLOOR times the largest: an ellipsoid of radii 1e-6 and 1e3 (condition
-    1e18) has no usable ``np.linalg.inv``, whose result there had a negative trace."""
-    w, v = np.linalg.eigh(0.5 * (M + np.swapaxes(M, -1, -2)))
+def _eigen_inverse(S: np.ndarray) -> np.ndarray:
+    """Inverse of symmetric matrices S (k, m, m) through their eigenvalues, floored at
+    SPD_FLOOR times the largest."""
+    w, v = np.linalg.eigh(S)
     w = np.maximum(w, SPD_FLOOR * np.max(np.abs(w), axis=-1, keepdims=True))
     return np.einsum("...ab,...b,...cb->...ac", v, 1.0 / w, v)
+
+
+def _adjugate(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Adjugate and determinant of symmetric 2×2 or 3×3 matrices S (k, m, m)."""
+    if S.shape[-1] == 2:
+        a, b, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 1]
+        adj = np.stack([np.stack([d, -b], -1), np.stack([-b, a], -1)], -2)
+        return adj, a * d - b * b
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+    d, e, f = S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    adj = np.stack([np.stack([A, B, C], -1), np.stack([B, D, E], -1), np.stack([C, E, F], -1)], -2)
+    return adj, a * A + b * B + c * C
+
+
+def spd_inverse(M: np.ndarray) -> np.ndarray:
+    """Inverse of symmetric positive definite matrices (..., m, m), floored at SPD_FLOOR times
+    the largest eigenvalue: an ellipsoid of radii 1e-6 and 1e3 (condition 1e18) has no usable
+    ``np.linalg.inv``, whose result there had a negative trace.
+
+    2×2 and 3×3 matrices that are positive definite (Sylvester's leading minors) with a
+    condition number at most ADJUGATE_CONDITION (bounded by tr^m / det) are inverted in closed
+    form, adj(M)/det(M), relative error about that condition times the machine epsilon; every
+    other one through its eigenvalues. The closed form is about 20× faster than ``eigh`` on
+    the stacks of the prediction set (N·N_o matrices, several per replan; docs/scaling.md).
+    """
+    M = np.asarray(M, dtype=float)
+    S = 0.5 * (M + np.swapaxes(M, -1, -2))
+    m = S.shape[-1]
+    if m not in (2, 3) or S.size == 0:
+        return _eigen_inverse(S)
+    flat = S.reshape(-1, m, m)
+    adj, det = _adjugate(flat)
+    trace = np.trace(flat, axis1=-2, axis2=-1)
+    minor2 = flat[:, 0, 0] * flat[:, 1, 1] - flat[:, 0, 1] ** 2
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        fast = (
+            (flat[:, 0, 0] > 0) & (minor2 > 0) & (det > 0) & (trace**m <= ADJUGATE_CONDITION * det)
+        )
+        out = adj / np.where(fast, det, 1.0)[:, None, None]
+    if not fast.all():
+        slow = ~fast
+        out[slow] = _eigen_inverse(flat[slow])
+    return out.reshape(S.shape)
 
 
 def minkowski_ball(P: np.ndarray, radius: np.ndarray) -> np.ndarray:

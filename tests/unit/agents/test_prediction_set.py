@@ -381,3 +381,31 @@ def test_the_kalman_filter_set_grows_with_the_noise_and_covers_the_filtered_esti
         err = np.linalg.norm(sim.prediction.centers[0] - truth.centers, axis=-1)
         assert np.all(err <= pset.center_radius[0] + 0.05)  # the filter tracks the agents
     assert radii[0.02][0] > radii[0.002][0] and radii[0.02][1] > radii[0.002][1]
+
+
+@pytest.mark.parametrize("m", [2, 3])
+def test_spd_inverse_matches_an_exact_inverse_at_every_conditioning(m: int) -> None:
+    """spd_inverse against the inverse of the exact spectrum (random rotations, eigenvalues
+    spread over 1e-9…1e3: both the closed form and the eigenvalue path), within the condition
+    number times a few ulps; an indefinite matrix floors its negative eigenvalue (the eigenvalue
+    path); the stack's shape is kept."""
+    from planner.agents.prediction_set import SPD_FLOOR, spd_inverse
+
+    rng = np.random.default_rng(7)
+    k = 400
+    Q = np.linalg.qr(rng.normal(size=(k, m, m)))[0]
+    w = 10.0 ** rng.uniform(-9, 3, size=(k, m))
+    w[: k // 4] = 10.0 ** rng.uniform(-1, 1, size=(k // 4, m))  # well conditioned
+    M = np.einsum("kab,kb,kcb->kac", Q, w, Q)
+    exact = np.einsum("kab,kb,kcb->kac", Q, 1.0 / w, Q)
+    got = spd_inverse(M.reshape(20, 20, m, m)).reshape(k, m, m)
+    cond = w.max(axis=1) / w.min(axis=1)
+    err = np.abs(got - exact).max(axis=(1, 2)) / np.abs(exact).max(axis=(1, 2))
+    assert np.all(err <= 1e-13 * np.maximum(cond, 1.0))
+    assert err[: k // 4].max() < 1e-12
+    # positive determinant, not positive definite: the negative eigenvalues are floored
+    bad = np.diag([-1.0, -2.0]) if m == 2 else np.diag([2.0, -1.0, -1.0])
+    inv = spd_inverse(bad)
+    top = np.abs(np.diag(bad)).max()
+    expect = np.diag(1.0 / np.maximum(np.diag(bad), SPD_FLOOR * top))
+    np.testing.assert_allclose(inv, expect, rtol=1e-12)
