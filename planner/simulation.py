@@ -255,6 +255,12 @@ class Simulation(StallResponse):
     def _measure_and_predict(self, snapshot: Any) -> AgentPrediction:
         """Sensor + estimation blocks (4.1)–(4.5)."""
         agents, N = self.scenario.agents, self.config.N
+        take_placement = getattr(agents, "take_placement", None)  # drags (InteractiveAgents)
+        if take_placement is not None and take_placement():
+            # agents placed while no time passed: the old measurements would read the jump as a
+            # velocity (a set then misses the agent); start afresh: a set estimator takes every
+            # velocity up to v_max until its second measurement
+            self.estimator.reset()
         if agents.kind == "robot":
             q_m = as_master(agents).joint_position(self.step_index)
             if self.sensor is not None:

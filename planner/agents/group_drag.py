@@ -69,6 +69,7 @@ class GroupFollowing:
     _last_step: int | None
     _last_centers: np.ndarray | None
     _last_matrices: np.ndarray | None
+    _placed: bool
 
     def _release_agents(self, name: str, idx: np.ndarray) -> None:
         """Overlapping groups (a hand inside an arm): other holds give up the grabbed agents."""
@@ -137,6 +138,16 @@ class GroupFollowing:
         if s1 <= s0:
             return None
         return np.mean(c1[idx] - c0[idx], axis=0) / ((s1 - s0) * self.dt)
+
+    def _placed_at_rest(self, hold: _GroupHold) -> None:
+        """A hold placed at once while no time passes: its agents' recorded centres move with
+        it, so that the finite difference of the truth velocity reads them at rest, not at the
+        jump over the window (0.3 m in 0.05 s read as 6 m/s); the placement is flagged for the
+        estimator (``_placed``)."""
+        centers = hold.centers()
+        for _, recorded in self._history:
+            recorded[hold.indices] = centers
+        self._placed = True
 
     def _record(self, step: int, centers: np.ndarray, matrices: np.ndarray) -> None:
         if self._last_step is not None and step < self._last_step:

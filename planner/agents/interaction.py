@@ -84,7 +84,8 @@ class InteractiveAgents(GroupFollowing, MasterFollowing):
             self._check_group(name)
             MotionLimiter(v, a, self.dt, np.zeros(1))  # refuses bounds that are not positive
         #: Drags follow the pointer within the motion bounds (off: a drag places the group at
-        #: once -- the demo switches this off while paused, when no time passes).
+        #: once, at rest, flagged for take_placement -- the demo switches this off while
+        #: paused, when no time passes).
         self.limit_motion = bool(self.motion_bounds)
         self.reset()
 
@@ -126,6 +127,7 @@ class InteractiveAgents(GroupFollowing, MasterFollowing):
         self._last_matrices: np.ndarray | None = None
         self._q: np.ndarray | None = None  # master joints at _last_step
         self._qd: np.ndarray | None = None
+        self._placed = False  # a group was placed at once since take_placement() last asked
 
     @property
     def held(self) -> set[str]:
@@ -200,6 +202,8 @@ class InteractiveAgents(GroupFollowing, MasterFollowing):
             hold.pose = pose  # at once
             if hold.follower is not None:
                 hold.follower.reset(pose)
+                if not self.limit_motion:  # a bounded group placed while paused, at rest
+                    self._placed_at_rest(hold)
 
     def release(self, name: str) -> None:
         """Let go of the handle; the group stays where it was left (its script stays suspended)."""
@@ -222,7 +226,17 @@ class InteractiveAgents(GroupFollowing, MasterFollowing):
                 self._returning = True  # back to the script at the joint velocity limits
             return
         for key in [name] if name is not None else list(self._holds):
-            self._holds.pop(key, None)
+            hold = self._holds.pop(key, None)
+            if hold is not None and hold.follower is not None and not self.limit_motion:
+                self._placed = True  # back on its script at once while paused: a jump
+
+    def take_placement(self) -> bool:
+        """Whether a group was placed (or given back to its script) at once, while no time
+        passed, since the last call; the flag is cleared. An estimator must not read such a
+        jump between two of its measurements as a velocity: the simulation then forgets the
+        agents' measurements (:meth:`planner.simulation.Simulation._measure_and_predict`)."""
+        placed, self._placed = self._placed, False
+        return placed
 
     def _grab_master(self, pose: Pose) -> None:
         q = self._master_q()

@@ -126,12 +126,17 @@ def test_hand_dragged_into_the_path_makes_the_plan_detour_and_stays_safe(fresh: 
 
 
 def test_a_drag_is_measured_like_a_camera_would(fresh: DemoApp) -> None:
+    """A drag while the simulation runs (drags then follow within the group's bounds; paused,
+    they place it at rest): once the follower has caught up, the truth velocity and the
+    estimator's are the pointer's."""
     app = fresh
     app.advance(3)
+    app.agents.limit_motion = True  # as while playing (advance() steps the paused app)
     v = np.array([0.0, 0.3])  # m/s, the body dragged sideways
     start = app.agents.anchors()["body"].position
     dt = app.scenario.dt
-    _drag(app, "body", start + dt * np.arange(1, 31)[:, None] * v)
+    _drag(app, "body", start + dt * np.arange(1, 61)[:, None] * v)
+    app.agents.limit_motion = False
     rec = app.sim.log.steps[-1]
     body = app.agents.groups["body"]
     np.testing.assert_allclose(rec.velocities[body], np.tile(v, (len(body), 1)), atol=1e-9)

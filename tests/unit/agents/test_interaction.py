@@ -330,3 +330,30 @@ def test_a_group_grabbed_mid_motion_slows_down_within_the_bounds() -> None:
     overshoot = anchor.position[0] - path[51:, 0].min()  # the reach goes along −x
     np.testing.assert_allclose(overshoot, speed**2 / (2 * a_max), rtol=0.2)
     np.testing.assert_allclose(path[-1], anchor.position, atol=1e-9)
+
+
+def test_a_group_placed_while_paused_is_at_rest_and_flagged_once() -> None:
+    """Paused (limit_motion off), a drag places the hand 0.3 m away at once: no time passed, so
+    after Play its truth velocity is zero (not the jump over the velocity window), and the
+    placement is reported once to the estimator's owner (take_placement); a drag while playing
+    is not a placement."""
+    agents = InteractiveAgents(_worker(), DT, motion_bounds={"hand": (0.5, 4.0)})
+    for k in range(20):
+        agents.snapshot(k)
+    assert not agents.take_placement()
+    agents.limit_motion = False  # paused
+    anchor = agents.anchors()["hand"]
+    agents.grab("hand", anchor.position, anchor.rotation)
+    agents.drag("hand", anchor.position + np.array([0.0, 0.3]))
+    agents.release("hand")
+    agents.limit_motion = True  # Play
+    snap = agents.snapshot(20)
+    np.testing.assert_allclose(snap.centers[0], anchor.position + np.array([0.0, 0.3]), atol=1e-12)
+    np.testing.assert_array_equal(snap.velocities[0], 0.0)
+    assert agents.take_placement() and not agents.take_placement()
+    agents.drag("hand", anchor.position)  # playing: followed within the bounds
+    agents.snapshot(21)
+    assert not agents.take_placement()
+    agents.limit_motion = False
+    agents.resume("hand")  # back on its script at once, while paused
+    assert agents.take_placement()

@@ -409,3 +409,35 @@ def test_spd_inverse_matches_an_exact_inverse_at_every_conditioning(m: int) -> N
     top = np.abs(np.diag(bad)).max()
     expect = np.diag(1.0 / np.maximum(np.diag(bad), SPD_FLOOR * top))
     np.testing.assert_allclose(inv, expect, rtol=1e-12)
+
+
+def test_the_set_after_a_paused_placement_holds_the_placed_hand() -> None:
+    """The demo paused, the worker's hand placed 0.25 m sideways, then Play: the first replan's
+    prediction set holds the hand where it truly is over the whole horizon (before, the jump
+    between the estimator's two measurements read as 8 m/s and the set moved off the
+    hand by centimetres within a step)."""
+    from app.web.session import load
+
+    loaded = load("itri_hrc", RunOptions(stop_at_goal=False, formulation="qps"))
+    sim, agents = loaded.sim, loaded.agents
+    agents.limit_motion = True
+    for _ in range(31):
+        sim.step()
+    agents.limit_motion = False
+    name = "left_hand"
+    idx = np.asarray(agents.groups[name])
+    anchor = agents.anchors()[name]
+    agents.grab(name, anchor.position, anchor.rotation)
+    agents.drag(name, anchor.position + np.array([0.0, 0.25, 0.0]))
+    agents.release(name)
+    agents.limit_motion = True
+    while sim.step_index % sim.config.Tc:
+        sim.step()
+    start = sim.step_index
+    sim.step()  # the replan after the placement
+    pset, centers = sim.prediction.set, sim.prediction.centers
+    assert pset is not None
+    for ell in range(sim.config.N):
+        truth = agents.snapshot(start + 1 + ell).centers[idx]
+        off = np.linalg.norm(truth - centers[ell][idx], axis=-1)
+        assert np.all(off <= pset.center_radius[ell][idx] + 1e-9), (ell, off)
