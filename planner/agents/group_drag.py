@@ -131,7 +131,8 @@ class GroupFollowing:
     def _group_velocity(self, idx: np.ndarray) -> np.ndarray | None:
         """Mean velocity of the agents ``idx`` over the last two recorded steps (None before
         two were recorded): what a group grabbed mid-motion keeps moving at (its follower
-        slows it within the bounds; stopped at once it read as v/Δt of acceleration)."""
+        slows it within the bounds; stopped at once it read as v/Δt of acceleration). The last
+        step's, not :meth:`_velocity`'s window mean: the bound is on the next second difference."""
         if len(self._history) < 2:
             return None
         (s0, c0), (s1, c1) = self._history[-2], self._history[-1]

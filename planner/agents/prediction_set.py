@@ -100,8 +100,8 @@ def spd_inverse(M: np.ndarray) -> np.ndarray:
     2×2 and 3×3 matrices that are positive definite (Sylvester's leading minors) with a
     condition number at most ADJUGATE_CONDITION (bounded by tr^m / det) are inverted in closed
     form, adj(M)/det(M), relative error about that condition times the machine epsilon; every
-    other one through its eigenvalues. The closed form is about 20× faster than ``eigh`` on
-    the stacks of the prediction set (N·N_o matrices, several per replan; docs/scaling.md).
+    other one through its eigenvalues. The closed form is 5–9× faster than ``eigh`` on the
+    stacks of the prediction set (N·N_o matrices, several per replan; docs/scaling.md).
     """
     M = np.asarray(M, dtype=float)
     S = 0.5 * (M + np.swapaxes(M, -1, -2))
