@@ -71,10 +71,9 @@ def status_markdown(s: dict[str, Any]) -> str:
     if s["held"]:
         what = ", ".join(s["held"])
         doing = "dragging" if s["dragging"] else "held"
-        lines += [
-            "",
-            f"**{doing.capitalize()}**: {what} (script suspended until *Resume script* or reset)",
-        ]
+        loop = "; a loop restart is a reset" if s.get("loop") else ""
+        until = f"*Resume script* or reset{loop}"
+        lines += ["", f"**{doing.capitalize()}**: {what} (script suspended until {until})"]
     for group, speed, accel in s.get("outrun", ()):
         lines += [
             "",

@@ -299,6 +299,12 @@ def test_an_agent_dragged_into_the_robot_brakes_it_and_the_run_recovers(fresh: D
     assert app.sim.plan.fallback == "brake"
     app.update_status()
     assert "Braking" in app.panel.status.content
+    assert "suspended until *Resume script* or reset" in app.panel.status.content
+    loop = app.loop
+    for app.loop in (True, False):  # a loop restart undoes the hold too: the status says so
+        app.update_status()
+        assert ("a loop restart is a reset" in app.panel.status.content) == app.loop
+    app.loop = loop
     _drag(app, "left_hand", np.array([home]))  # taken away again
     app.advance(30)
     assert app.sim.plan.fallback != "brake"
